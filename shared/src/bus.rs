@@ -1,0 +1,327 @@
+//! The iceoryx2 bus: one node per process, topics as publish-subscribe + event pairs.
+//!
+//! A publisher sends a sample and then notifies the event service of the same name; a consumer
+//! attaches the [`Sub::listener`] to a WaitSet and sleeps until something arrives. Nothing spins.
+//!
+//! Isolation: every name (shared memory and files) starts with the bus prefix, taken from the
+//! environment variable [`PREFIX_ENV`] (default [`DEFAULT_PREFIX`]). Tests give each run its own
+//! prefix; the supervisor hands its prefix to every child.
+//!
+//! Safe overflow stays on: a slow or frozen subscriber loses its oldest samples, it never blocks a
+//! publisher. Nodes and WaitSets use `SignalHandlingMode::Disabled`; signals are handled with
+//! signal-hook in [`crate::shutdown`].
+
+use core::fmt::Debug;
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+
+use crate::clock;
+use crate::topics::{EVENT_DATA, EVENT_NOTIFIER_DEAD, Topic};
+
+/// Environment variable holding the bus prefix.
+pub const PREFIX_ENV: &str = "EXO_BUS_PREFIX";
+/// Prefix when [`PREFIX_ENV`] is unset.
+pub const DEFAULT_PREFIX: &str = "exo_";
+
+/// A bus operation that failed, with the service it concerned.
+#[derive(Debug, thiserror::Error)]
+pub enum BusError {
+    #[error(
+        "bus prefix {prefix:?} is not usable as a file-name prefix (letters, digits, '_', '-', '.')"
+    )]
+    Prefix { prefix: String },
+    #[error("cannot create the iceoryx2 node '{node}': {detail}")]
+    Node { node: String, detail: String },
+    #[error("{op} on service '{service}' failed: {detail}")]
+    Service {
+        op: &'static str,
+        service: String,
+        detail: String,
+    },
+}
+
+fn svc_err(op: &'static str, service: &str, e: impl Debug) -> BusError {
+    BusError::Service {
+        op,
+        service: service.to_string(),
+        detail: format!("{e:?}"),
+    }
+}
+
+/// What a payload must be to travel on the bus.
+pub trait Payload: Debug + ZeroCopySend + Copy + 'static {}
+impl<T: Debug + ZeroCopySend + Copy + 'static> Payload for T {}
+
+/// One process's connection to the bus.
+pub struct Bus {
+    node: Node<ipc::Service>,
+    prefix: String,
+}
+
+/// The prefix this process uses: [`PREFIX_ENV`] or [`DEFAULT_PREFIX`].
+pub fn prefix_from_env() -> String {
+    std::env::var(PREFIX_ENV)
+        .ok()
+        .filter(|p| !p.is_empty())
+        .unwrap_or_else(|| DEFAULT_PREFIX.to_string())
+}
+
+/// The iceoryx2 configuration for a prefix.
+pub fn config_for(prefix: &str) -> Result<Config, BusError> {
+    let ok = !prefix.is_empty()
+        && prefix.len() <= 64
+        && prefix
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-' || b == b'.');
+    if !ok {
+        return Err(BusError::Prefix {
+            prefix: prefix.to_string(),
+        });
+    }
+    let mut config = Config::default();
+    config.global.prefix = FileName::new(prefix.as_bytes()).map_err(|_| BusError::Prefix {
+        prefix: prefix.to_string(),
+    })?;
+    Ok(config)
+}
+
+impl Bus {
+    /// Joins the bus named by the environment's prefix as node `name`.
+    pub fn open(name: &str) -> Result<Self, BusError> {
+        Self::open_with_prefix(name, &prefix_from_env())
+    }
+
+    /// Joins the bus with an explicit prefix.
+    pub fn open_with_prefix(name: &str, prefix: &str) -> Result<Self, BusError> {
+        iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Warn);
+        let config = config_for(prefix)?;
+        let node_err = |e: &dyn Debug| BusError::Node {
+            node: name.to_string(),
+            detail: format!("{e:?}"),
+        };
+        let node_name = NodeName::new(name).map_err(|e| node_err(&e))?;
+        let node = NodeBuilder::new()
+            .name(&node_name)
+            .config(&config)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(|e| node_err(&e))?;
+        Ok(Self {
+            node,
+            prefix: prefix.to_string(),
+        })
+    }
+
+    /// The prefix of this bus.
+    pub fn prefix(&self) -> &str {
+        &self.prefix
+    }
+
+    /// The underlying iceoryx2 node.
+    pub fn node(&self) -> &Node<ipc::Service> {
+        &self.node
+    }
+
+    fn services<T: Payload>(
+        &self,
+        topic: &Topic<T>,
+    ) -> Result<
+        (
+            iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
+            iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
+        ),
+        BusError,
+    > {
+        let name: ServiceName = topic
+            .name
+            .try_into()
+            .map_err(|e| svc_err("name", topic.name, e))?;
+        let pubsub = self
+            .node
+            .service_builder(&name)
+            .publish_subscribe::<T>()
+            .enable_safe_overflow(true)
+            .subscriber_max_buffer_size(topic.max_buffer)
+            .history_size(0)
+            .max_publishers(topic.max_publishers)
+            .max_subscribers(topic.max_subscribers)
+            .max_nodes(topic.max_publishers + topic.max_subscribers)
+            .open_or_create()
+            .map_err(|e| svc_err("open publish-subscribe", topic.name, e))?;
+        let event = self
+            .node
+            .service_builder(&name)
+            .event()
+            .max_notifiers(topic.max_publishers)
+            .max_listeners(topic.max_subscribers)
+            .max_nodes(topic.max_publishers + topic.max_subscribers)
+            .notifier_dead_event(EventId::new(EVENT_NOTIFIER_DEAD))
+            .open_or_create()
+            .map_err(|e| svc_err("open event", topic.name, e))?;
+        Ok((pubsub, event))
+    }
+
+    /// A publisher on `topic`.
+    pub fn publisher<T: Payload>(&self, topic: &Topic<T>) -> Result<Pub<T>, BusError> {
+        let (pubsub, event) = self.services(topic)?;
+        let publisher = pubsub
+            .publisher_builder()
+            .max_loaned_samples(2)
+            .create()
+            .map_err(|e| svc_err("create publisher", topic.name, e))?;
+        let notifier = event
+            .notifier_builder()
+            .default_event_id(EventId::new(EVENT_DATA))
+            .create()
+            .map_err(|e| svc_err("create notifier", topic.name, e))?;
+        Ok(Pub {
+            publisher,
+            notifier,
+            name: topic.name,
+        })
+    }
+
+    /// A control-path subscriber on `topic` with the topic's buffer.
+    pub fn subscriber<T: Payload>(&self, topic: &Topic<T>) -> Result<Sub<T>, BusError> {
+        self.subscriber_with_buffer(topic, topic.buffer)
+    }
+
+    /// A read-only observer (latency-probe, recorder, console): a subscriber with its own
+    /// buffer. With safe overflow an observer that falls behind loses its oldest samples; it
+    /// never slows a publisher.
+    pub fn observer<T: Payload>(
+        &self,
+        topic: &Topic<T>,
+        buffer: usize,
+    ) -> Result<Sub<T>, BusError> {
+        self.subscriber_with_buffer(topic, buffer.clamp(1, topic.max_buffer))
+    }
+
+    fn subscriber_with_buffer<T: Payload>(
+        &self,
+        topic: &Topic<T>,
+        buffer: usize,
+    ) -> Result<Sub<T>, BusError> {
+        let (pubsub, event) = self.services(topic)?;
+        let subscriber = pubsub
+            .subscriber_builder()
+            .buffer_size(buffer)
+            .create()
+            .map_err(|e| svc_err("create subscriber", topic.name, e))?;
+        let listener = event
+            .listener_builder()
+            .create()
+            .map_err(|e| svc_err("create listener", topic.name, e))?;
+        Ok(Sub {
+            subscriber,
+            listener,
+            name: topic.name,
+        })
+    }
+}
+
+/// A WaitSet that leaves signals to [`crate::shutdown`].
+pub fn waitset() -> Result<WaitSet<ipc::Service>, BusError> {
+    WaitSetBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(|e| svc_err("create waitset", "-", e))
+}
+
+/// Publishing end of a topic.
+pub struct Pub<T: Payload> {
+    publisher: Publisher<ipc::Service, T, ()>,
+    notifier: Notifier<ipc::Service>,
+    name: &'static str,
+}
+
+impl<T: Payload> Pub<T> {
+    /// Sends `value` and wakes the subscribers. Does not allocate.
+    pub fn send(&self, value: T) -> Result<(), BusError> {
+        self.send_stamped(value, |_, _| {})
+    }
+
+    /// Sends `value`; `stamp` is called with the sample in shared memory and the current
+    /// CLOCK_MONOTONIC time as the last write before the send, so publish stamps exclude the
+    /// copy.
+    pub fn send_stamped(&self, value: T, stamp: impl FnOnce(&mut T, u64)) -> Result<(), BusError> {
+        let sample = self
+            .publisher
+            .loan_uninit()
+            .map_err(|e| svc_err("loan", self.name, e))?;
+        let mut sample = sample.write_payload(value);
+        stamp(sample.payload_mut(), clock::now_ns());
+        sample.send().map_err(|e| svc_err("send", self.name, e))?;
+        self.notifier
+            .notify()
+            .map_err(|e| svc_err("notify", self.name, e))?;
+        Ok(())
+    }
+
+    /// The service name.
+    pub fn name(&self) -> &'static str {
+        self.name
+    }
+}
+
+/// What [`Sub::drain`] saw besides the samples.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+pub struct Drained {
+    /// Samples handed to the callback.
+    pub samples: usize,
+    /// Times iceoryx2 reported that a publisher's process died.
+    pub publishers_died: u64,
+}
+
+/// Receiving end of a topic.
+pub struct Sub<T: Payload> {
+    subscriber: Subscriber<ipc::Service, T, ()>,
+    listener: Listener<ipc::Service>,
+    name: &'static str,
+}
+
+impl<T: Payload> Sub<T> {
+    /// The listener to attach to a WaitSet.
+    pub fn listener(&self) -> &Listener<ipc::Service> {
+        &self.listener
+    }
+
+    /// Clears pending notifications and hands every waiting sample to `f`, oldest first.
+    pub fn drain(&self, mut f: impl FnMut(&T)) -> Result<Drained, BusError> {
+        let mut out = Drained::default();
+        self.listener
+            .try_wait(|ev| {
+                if ev.id.as_value() == EVENT_NOTIFIER_DEAD {
+                    out.publishers_died += ev.count;
+                }
+            })
+            .map_err(|e| svc_err("listen", self.name, e))?;
+        while let Some(sample) = self
+            .subscriber
+            .receive()
+            .map_err(|e| svc_err("receive", self.name, e))?
+        {
+            f(sample.payload());
+            out.samples += 1;
+        }
+        Ok(out)
+    }
+
+    /// Takes one waiting sample without touching the notifications.
+    pub fn try_receive(&self) -> Result<Option<T>, BusError> {
+        Ok(self
+            .subscriber
+            .receive()
+            .map_err(|e| svc_err("receive", self.name, e))?
+            .map(|s| *s.payload()))
+    }
+
+    /// The service name.
+    pub fn name(&self) -> &'static str {
+        self.name
+    }
+}

@@ -1,0 +1,30 @@
+//! Common types of the exoskeleton controller.
+//!
+//! This crate is the single place that defines what travels between the processes of the
+//! pipeline (`acquire` → `resample` → `predict` → `actuate`) and how they reach each other:
+//!
+//! * [`payload`]: every `#[repr(C)]` sample struct sent over iceoryx2 shared memory, with
+//!   versioned type names and compile-time layout checks;
+//! * [`topics`]: every service name together with its quality of service, so that the first
+//!   process that creates a service and every later one that opens it agree;
+//! * [`bus`]: thin wrappers that pair a publish-subscribe service with an event service of the
+//!   same name, so consumers block in a WaitSet instead of spinning;
+//! * [`clock`]: CLOCK_MONOTONIC nanoseconds, the only host time base of the project;
+//! * [`shutdown`] and [`ready`]: SIGINT/SIGTERM handling and the readiness handshake with the
+//!   supervisor;
+//! * [`dataset`]: the on-disk dataset format (100 Hz CSV) read and written by the tools.
+//!
+//! The paper's general form holds throughout: `m` IMUs with 6 channels each and `k` force cells
+//! per foot. Capacities are fixed ([`payload::MAX_IMUS`], [`payload::MAX_CELLS`]); the counts in
+//! use travel in the payload.
+
+pub mod bus;
+pub mod clock;
+pub mod dataset;
+pub mod logging;
+pub mod payload;
+pub mod ready;
+pub mod shutdown;
+pub mod topics;
+
+pub use payload::*;

@@ -1,0 +1,59 @@
+//! Every service name of the pipeline with its quality of service.
+//!
+//! iceoryx2 fixes a service's limits when the first process creates it; later openers that ask
+//! for more fail. Every process therefore takes the settings from here (through
+//! [`crate::bus::Bus`]), whichever of them happens to start first.
+
+use crate::payload::*;
+
+/// A publish-subscribe topic: its name, payload type and limits. Each topic is paired with an
+/// event service of the same name that publishers notify after each send.
+pub struct Topic<T> {
+    /// Service name (without the bus prefix, which goes into the iceoryx2 config).
+    pub name: &'static str,
+    /// Largest subscriber buffer the service allows.
+    pub max_buffer: usize,
+    /// Buffer a control-path subscriber asks for (observers ask for less, see `Bus::observe`).
+    pub buffer: usize,
+    /// Publishers at once: a restarted or swapped-in process overlaps with the old one.
+    pub max_publishers: usize,
+    /// Subscribers at once: the consumer stage plus observers (probe, recorder, console).
+    pub max_subscribers: usize,
+    _t: core::marker::PhantomData<fn() -> T>,
+}
+
+impl<T> Topic<T> {
+    const fn new(
+        name: &'static str,
+        buffer: usize,
+        max_publishers: usize,
+        max_subscribers: usize,
+    ) -> Self {
+        Self {
+            name,
+            max_buffer: buffer,
+            buffer,
+            max_publishers,
+            max_subscribers,
+            _t: core::marker::PhantomData,
+        }
+    }
+}
+
+/// Raw IMU samples, 1000 Hz per sensor, delivered in radio bursts.
+pub const IMU: Topic<ImuSample> = Topic::new("exo/raw/imu", 1024, 4, 8);
+/// Raw insole samples, 200 Hz per foot.
+pub const PLANTAR: Topic<PlantarSample> = Topic::new("exo/raw/plantar", 256, 4, 8);
+/// 100 Hz frames from the resampler.
+pub const FRAMES: Topic<Frame> = Topic::new("exo/frames", 128, 4, 8);
+/// Predictions, one per frame per predictor (two predictors during a live swap).
+pub const PREDICTIONS: Topic<Prediction> = Topic::new("exo/predictions", 128, 4, 8);
+/// Assist commands written to the board (for observers).
+pub const COMMANDS: Topic<AssistCommand> = Topic::new("exo/commands", 64, 4, 8);
+/// Actuator and board events (for observers).
+pub const ACTUATOR_EVENTS: Topic<ActuatorEvent> = Topic::new("exo/actuator-events", 256, 4, 8);
+
+/// Event id a publisher notifies with after a send.
+pub const EVENT_DATA: usize = 1;
+/// Event id iceoryx2 emits when a notifier's process died.
+pub const EVENT_NOTIFIER_DEAD: usize = 254;
