@@ -56,6 +56,11 @@ fn svc_err(op: &'static str, service: &str, e: impl Debug) -> BusError {
 pub trait Payload: Debug + ZeroCopySend + Copy + 'static {}
 impl<T: Debug + ZeroCopySend + Copy + 'static> Payload for T {}
 
+type Services<T> = (
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
+    iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
+);
+
 /// One process's connection to the bus.
 pub struct Bus {
     node: Node<ipc::Service>,
@@ -126,16 +131,7 @@ impl Bus {
         &self.node
     }
 
-    fn services<T: Payload>(
-        &self,
-        topic: &Topic<T>,
-    ) -> Result<
-        (
-            iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
-            iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
-        ),
-        BusError,
-    > {
+    fn services<T: Payload>(&self, topic: &Topic<T>) -> Result<Services<T>, BusError> {
         let name: ServiceName = topic
             .name
             .try_into()
@@ -220,6 +216,7 @@ impl Bus {
             subscriber,
             listener,
             name: topic.name,
+            died: core::cell::Cell::new(0),
         })
     }
 }
@@ -282,12 +279,31 @@ pub struct Sub<T: Payload> {
     subscriber: Subscriber<ipc::Service, T, ()>,
     listener: Listener<ipc::Service>,
     name: &'static str,
+    died: core::cell::Cell<u64>,
 }
 
 impl<T: Payload> Sub<T> {
     /// The listener to attach to a WaitSet.
     pub fn listener(&self) -> &Listener<ipc::Service> {
         &self.listener
+    }
+
+    /// Sleeps until a publisher notifies or `timeout` passes (a signal also ends the wait).
+    /// For a process with one input this is the whole event loop; it takes no WaitSet.
+    pub fn wait(&self, timeout: core::time::Duration) -> Result<(), BusError> {
+        let died = &self.died;
+        match self.listener.timed_wait(
+            |ev| {
+                if ev.id.as_value() == EVENT_NOTIFIER_DEAD {
+                    died.set(died.get() + ev.count);
+                }
+            },
+            timeout,
+        ) {
+            Ok(_) => Ok(()),
+            Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => Ok(()),
+            Err(e) => Err(svc_err("wait", self.name, e)),
+        }
     }
 
     /// Clears pending notifications and hands every waiting sample to `f`, oldest first.
@@ -300,6 +316,7 @@ impl<T: Payload> Sub<T> {
                 }
             })
             .map_err(|e| svc_err("listen", self.name, e))?;
+        out.publishers_died += self.died.replace(0);
         while let Some(sample) = self
             .subscriber
             .receive()

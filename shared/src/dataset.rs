@@ -367,10 +367,10 @@ pub fn read_trial(path: &Path) -> Result<Trial, DatasetError> {
             }
             match *col {
                 Col::Time => {
-                    if let Some(&prev) = trial.t.last() {
-                        if v <= prev {
-                            return Err(verr(&format!("a time after the previous row's {prev}")));
-                        }
+                    if let Some(&prev) = trial.t.last()
+                        && v <= prev
+                    {
+                        return Err(verr(&format!("a time after the previous row's {prev}")));
                     }
                     t = v;
                 }
