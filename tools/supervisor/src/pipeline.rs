@@ -1,0 +1,708 @@
+//! The pipeline file: which services to run, in which order, with which restart policy.
+//!
+//! ```toml
+//! [bus]
+//! prefix = "exo_"            # optional; else EXO_BUS_PREFIX, else "exo_"
+//! [supervisor]
+//! log_dir = "out/logs"       # <log_dir>/<service>.log; default "logs"
+//! ready_timeout_ms = 10000
+//! stop_grace_ms = 2000
+//! [[service]]
+//! name = "actuate"
+//! command = "exo-actuate"    # bare name: next to the supervisor's executable, then PATH
+//! args = ["--board", "emulated"]
+//! env = { RUST_LOG = "info" }
+//! cwd = "."                  # optional; default: the pipeline file's directory
+//! restart = "on-failure"     # never | on-failure | always
+//! restart_delay_ms = 200
+//! max_restart_delay_ms = 5000
+//! max_restarts = 5
+//! restart_window_s = 60
+//! ready = true
+//! ```
+//!
+//! Relative paths (`log_dir`, `cwd`, a `command` containing a `/`) are relative to the file's
+//! directory. Services run with that directory (or `cwd`) as their working directory, so
+//! relative paths in `args` are relative to it too.
+//!
+//! Every error names the file, the line and column, and the field (`service[1].restart`; the
+//! index counts `[[service]]` tables from 0).
+
+use std::collections::{BTreeMap, HashMap};
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use serde::Deserialize;
+use toml::Spanned;
+
+use crate::error::{Location, PipelineError};
+
+/// Environment variables the supervisor sets itself; a service may not override them.
+pub const RESERVED_ENV: &[&str] = &[exo_shared::ready::READY_FD_ENV, exo_shared::bus::PREFIX_ENV];
+
+/// When a service that exited is started again (dora's vocabulary).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RestartPolicy {
+    /// Leave it down.
+    Never,
+    /// Restart after a non-zero exit or a death by signal.
+    OnFailure,
+    /// Restart after any exit.
+    Always,
+}
+
+impl RestartPolicy {
+    /// Whether an exit (`failed` = non-zero or signal) calls for a restart.
+    pub fn restarts_after(self, failed: bool) -> bool {
+        match self {
+            Self::Never => false,
+            Self::OnFailure => failed,
+            Self::Always => true,
+        }
+    }
+}
+
+/// One service of the pipeline, resolved and validated.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ServiceSpec {
+    /// Unique name; also the log file's name.
+    pub name: String,
+    /// The command as written (resolved to a program when the supervisor starts).
+    pub command: String,
+    pub args: Vec<String>,
+    /// Extra environment (on top of the supervisor's own).
+    pub env: BTreeMap<String, String>,
+    /// Working directory (absolute).
+    pub cwd: PathBuf,
+    pub restart: RestartPolicy,
+    /// First backoff; doubles with each restart up to `max_restart_delay`.
+    pub restart_delay: Duration,
+    pub max_restart_delay: Duration,
+    /// Restarts allowed within `restart_window`; one more failure gives up on the service.
+    pub max_restarts: u32,
+    pub restart_window: Duration,
+    /// Wait for the readiness handshake before starting the next service.
+    pub ready: bool,
+}
+
+/// A validated pipeline.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Pipeline {
+    /// Where it came from (for messages).
+    pub origin: String,
+    /// Directory relative paths were resolved against (absolute).
+    pub base_dir: PathBuf,
+    /// The bus prefix handed to every child as `EXO_BUS_PREFIX`.
+    pub bus_prefix: String,
+    /// Directory of the per-service log files (absolute).
+    pub log_dir: PathBuf,
+    pub ready_timeout: Duration,
+    pub stop_grace: Duration,
+    /// In start order.
+    pub services: Vec<ServiceSpec>,
+}
+
+/// Default `[supervisor] log_dir`.
+pub const DEFAULT_LOG_DIR: &str = "logs";
+/// Default `ready_timeout_ms`.
+pub const DEFAULT_READY_TIMEOUT_MS: u64 = 10_000;
+/// Default `stop_grace_ms`.
+pub const DEFAULT_STOP_GRACE_MS: u64 = 2_000;
+/// Default `restart_delay_ms`.
+pub const DEFAULT_RESTART_DELAY_MS: u64 = 200;
+/// Default `max_restart_delay_ms`.
+pub const DEFAULT_MAX_RESTART_DELAY_MS: u64 = 5_000;
+/// Default `max_restarts`.
+pub const DEFAULT_MAX_RESTARTS: u32 = 5;
+/// Default `restart_window_s`.
+pub const DEFAULT_RESTART_WINDOW_S: u64 = 60;
+
+const MAX_READY_TIMEOUT_MS: u64 = 3_600_000;
+const MAX_STOP_GRACE_MS: u64 = 600_000;
+const MAX_DELAY_MS: u64 = 3_600_000;
+const MAX_WINDOW_S: u64 = 7 * 86_400;
+
+// ---- raw file schema ---------------------------------------------------------------------
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawFile {
+    bus: Option<RawBus>,
+    supervisor: Option<RawSupervisor>,
+    #[serde(default)]
+    service: Vec<RawService>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawBus {
+    prefix: Option<Spanned<String>>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawSupervisor {
+    log_dir: Option<Spanned<String>>,
+    ready_timeout_ms: Option<Spanned<u64>>,
+    stop_grace_ms: Option<Spanned<u64>>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawService {
+    name: Spanned<String>,
+    command: Spanned<String>,
+    #[serde(default)]
+    args: Vec<Spanned<String>>,
+    #[serde(default)]
+    env: BTreeMap<Spanned<String>, String>,
+    cwd: Option<Spanned<String>>,
+    restart: Option<RestartPolicy>,
+    restart_delay_ms: Option<Spanned<u64>>,
+    max_restart_delay_ms: Option<Spanned<u64>>,
+    max_restarts: Option<u32>,
+    restart_window_s: Option<Spanned<u64>>,
+    ready: Option<bool>,
+}
+
+// ---- validation shared by parsing and `Pipeline::validate` --------------------------------
+
+/// Builds `Invalid` errors with the origin and (when parsing) the text for locations.
+struct Ctx<'a> {
+    origin: &'a str,
+    text: Option<&'a str>,
+}
+
+impl Ctx<'_> {
+    fn invalid(&self, span: Option<Range<usize>>, field: String, message: String) -> PipelineError {
+        PipelineError::Invalid {
+            origin: self.origin.to_string(),
+            location: match (self.text, span) {
+                (Some(t), Some(s)) => Some(Location::of_offset(t, s.start)),
+                _ => None,
+            },
+            field,
+            message,
+        }
+    }
+}
+
+fn check_name(
+    ctx: &Ctx,
+    field: String,
+    name: &str,
+    span: Option<Range<usize>>,
+) -> Result<(), PipelineError> {
+    let ok = !name.is_empty()
+        && name.len() <= 64
+        && !name.starts_with('.')
+        && name
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-' || b == b'.');
+    if ok {
+        Ok(())
+    } else {
+        Err(ctx.invalid(
+            span,
+            field,
+            format!(
+                "service name {name:?} must be 1..=64 characters of letters, digits, '_', '-', '.' \
+                 (not starting with '.'): it names the log file"
+            ),
+        ))
+    }
+}
+
+fn check_text(
+    ctx: &Ctx,
+    field: String,
+    value: &str,
+    span: Option<Range<usize>>,
+    nonempty: bool,
+) -> Result<(), PipelineError> {
+    if nonempty && value.trim().is_empty() {
+        return Err(ctx.invalid(span, field, "must not be empty".into()));
+    }
+    if value.contains('\0') {
+        return Err(ctx.invalid(span, field, "must not contain a NUL byte".into()));
+    }
+    Ok(())
+}
+
+fn check_range(
+    ctx: &Ctx,
+    field: String,
+    value: u64,
+    span: Option<Range<usize>>,
+    min: u64,
+    max: u64,
+    unit: &str,
+) -> Result<(), PipelineError> {
+    if (min..=max).contains(&value) {
+        Ok(())
+    } else {
+        Err(ctx.invalid(
+            span,
+            field,
+            format!("{value} {unit} is out of range: expected {min}..={max} {unit}"),
+        ))
+    }
+}
+
+fn check_env_key(
+    ctx: &Ctx,
+    field: String,
+    key: &str,
+    span: Option<Range<usize>>,
+) -> Result<(), PipelineError> {
+    if key.is_empty() || key.contains('=') || key.contains('\0') {
+        return Err(ctx.invalid(
+            span,
+            field,
+            format!("environment variable name {key:?} must be non-empty without '=' or NUL"),
+        ));
+    }
+    if RESERVED_ENV.contains(&key) {
+        return Err(ctx.invalid(
+            span,
+            field,
+            format!("{key} is set by the supervisor itself and cannot be overridden"),
+        ));
+    }
+    Ok(())
+}
+
+fn check_prefix(
+    ctx: &Ctx,
+    field: String,
+    prefix: &str,
+    span: Option<Range<usize>>,
+) -> Result<(), PipelineError> {
+    exo_shared::bus::config_for(prefix)
+        .map(|_| ())
+        .map_err(|e| ctx.invalid(span, field, e.to_string()))
+}
+
+fn resolve(base: &Path, p: &str) -> PathBuf {
+    let p = Path::new(p);
+    if p.is_absolute() {
+        p.to_path_buf()
+    } else {
+        base.join(p)
+    }
+}
+
+fn ms(v: u64) -> Duration {
+    Duration::from_millis(v)
+}
+
+impl Pipeline {
+    /// Reads and validates a pipeline file. Relative paths are relative to its directory.
+    pub fn from_file(path: impl AsRef<Path>) -> Result<Self, PipelineError> {
+        let path = path.as_ref();
+        let text = std::fs::read_to_string(path).map_err(|error| PipelineError::Read {
+            path: path.to_path_buf(),
+            error,
+        })?;
+        Self::from_str(&text, path)
+    }
+
+    /// Parses and validates pipeline text. `origin` names it in errors; its parent directory
+    /// (or the current directory when it has none) is the base of relative paths.
+    pub fn from_str(text: &str, origin: impl AsRef<Path>) -> Result<Self, PipelineError> {
+        let origin_path = origin.as_ref();
+        let origin = origin_path.display().to_string();
+        let raw: RawFile = toml::from_str(text).map_err(|e| syntax_error(&origin, text, e))?;
+        let cwd = std::env::current_dir().unwrap_or_else(|_| PathBuf::from("/"));
+        let base_dir = match origin_path.parent() {
+            Some(p) if !p.as_os_str().is_empty() => cwd.join(p),
+            _ => cwd,
+        };
+        let ctx = Ctx {
+            origin: &origin,
+            text: Some(text),
+        };
+        let span = |s: &Spanned<String>| Some(s.span());
+        let nspan = |s: &Spanned<u64>| Some(s.span());
+
+        // [bus]
+        let bus_prefix = match raw.bus.and_then(|b| b.prefix) {
+            Some(p) => {
+                check_prefix(&ctx, "bus.prefix".into(), p.get_ref(), span(&p))?;
+                p.into_inner()
+            }
+            None => {
+                let p = exo_shared::bus::prefix_from_env();
+                let field = format!("bus.prefix (from {})", exo_shared::bus::PREFIX_ENV);
+                check_prefix(&ctx, field, &p, None)?;
+                p
+            }
+        };
+
+        // [supervisor]
+        let sup = raw.supervisor.unwrap_or(RawSupervisor {
+            log_dir: None,
+            ready_timeout_ms: None,
+            stop_grace_ms: None,
+        });
+        let log_dir = match &sup.log_dir {
+            Some(d) => {
+                check_text(
+                    &ctx,
+                    "supervisor.log_dir".into(),
+                    d.get_ref(),
+                    span(d),
+                    true,
+                )?;
+                resolve(&base_dir, d.get_ref())
+            }
+            None => base_dir.join(DEFAULT_LOG_DIR),
+        };
+        let ready_timeout_ms = match &sup.ready_timeout_ms {
+            Some(v) => {
+                check_range(
+                    &ctx,
+                    "supervisor.ready_timeout_ms".into(),
+                    *v.get_ref(),
+                    nspan(v),
+                    1,
+                    MAX_READY_TIMEOUT_MS,
+                    "ms",
+                )?;
+                *v.get_ref()
+            }
+            None => DEFAULT_READY_TIMEOUT_MS,
+        };
+        let stop_grace_ms = match &sup.stop_grace_ms {
+            Some(v) => {
+                check_range(
+                    &ctx,
+                    "supervisor.stop_grace_ms".into(),
+                    *v.get_ref(),
+                    nspan(v),
+                    0,
+                    MAX_STOP_GRACE_MS,
+                    "ms",
+                )?;
+                *v.get_ref()
+            }
+            None => DEFAULT_STOP_GRACE_MS,
+        };
+
+        // [[service]]
+        if raw.service.is_empty() {
+            return Err(ctx.invalid(
+                None,
+                "service".into(),
+                "the pipeline has no [[service]] table".into(),
+            ));
+        }
+        let mut seen: HashMap<String, usize> = HashMap::new();
+        let mut services = Vec::with_capacity(raw.service.len());
+        for (i, s) in raw.service.into_iter().enumerate() {
+            let f = |name: &str| format!("service[{i}].{name}");
+            check_name(&ctx, f("name"), s.name.get_ref(), span(&s.name))?;
+            if let Some(first) = seen.insert(s.name.get_ref().clone(), i) {
+                return Err(ctx.invalid(
+                    span(&s.name),
+                    f("name"),
+                    format!(
+                        "duplicate service name {:?} (also service[{first}])",
+                        s.name.get_ref()
+                    ),
+                ));
+            }
+            check_text(
+                &ctx,
+                f("command"),
+                s.command.get_ref(),
+                span(&s.command),
+                true,
+            )?;
+            for (j, a) in s.args.iter().enumerate() {
+                check_text(
+                    &ctx,
+                    format!("service[{i}].args[{j}]"),
+                    a.get_ref(),
+                    span(a),
+                    false,
+                )?;
+            }
+            let mut env = BTreeMap::new();
+            for (k, v) in s.env {
+                let field = format!("service[{i}].env.{}", k.get_ref());
+                check_env_key(&ctx, field.clone(), k.get_ref(), span(&k))?;
+                check_text(&ctx, field, &v, span(&k), false)?;
+                env.insert(k.into_inner(), v);
+            }
+            let cwd = match &s.cwd {
+                Some(c) => {
+                    check_text(&ctx, f("cwd"), c.get_ref(), span(c), true)?;
+                    resolve(&base_dir, c.get_ref())
+                }
+                None => base_dir.clone(),
+            };
+            let get = |v: &Option<Spanned<u64>>, default: u64| {
+                v.as_ref().map_or(default, |v| *v.get_ref())
+            };
+            let delay = get(&s.restart_delay_ms, DEFAULT_RESTART_DELAY_MS);
+            let max_delay = get(
+                &s.max_restart_delay_ms,
+                DEFAULT_MAX_RESTART_DELAY_MS.max(delay),
+            );
+            let window = get(&s.restart_window_s, DEFAULT_RESTART_WINDOW_S);
+            check_range(
+                &ctx,
+                f("restart_delay_ms"),
+                delay,
+                s.restart_delay_ms.as_ref().map(|v| v.span()),
+                1,
+                MAX_DELAY_MS,
+                "ms",
+            )?;
+            check_range(
+                &ctx,
+                f("max_restart_delay_ms"),
+                max_delay,
+                s.max_restart_delay_ms.as_ref().map(|v| v.span()),
+                1,
+                MAX_DELAY_MS,
+                "ms",
+            )?;
+            if max_delay < delay {
+                return Err(ctx.invalid(
+                    s.max_restart_delay_ms.as_ref().map(|v| v.span()),
+                    f("max_restart_delay_ms"),
+                    format!("{max_delay} ms is smaller than restart_delay_ms = {delay} ms"),
+                ));
+            }
+            check_range(
+                &ctx,
+                f("restart_window_s"),
+                window,
+                s.restart_window_s.as_ref().map(|v| v.span()),
+                1,
+                MAX_WINDOW_S,
+                "s",
+            )?;
+            services.push(ServiceSpec {
+                name: s.name.into_inner(),
+                command: s.command.into_inner(),
+                args: s.args.into_iter().map(Spanned::into_inner).collect(),
+                env,
+                cwd,
+                restart: s.restart.unwrap_or(RestartPolicy::OnFailure),
+                restart_delay: ms(delay),
+                max_restart_delay: ms(max_delay),
+                max_restarts: s.max_restarts.unwrap_or(DEFAULT_MAX_RESTARTS),
+                restart_window: Duration::from_secs(window),
+                ready: s.ready.unwrap_or(true),
+            });
+        }
+
+        Ok(Self {
+            origin,
+            base_dir,
+            bus_prefix,
+            log_dir,
+            ready_timeout: ms(ready_timeout_ms),
+            stop_grace: ms(stop_grace_ms),
+            services,
+        })
+    }
+
+    /// Checks a pipeline that may have been built or changed in code (the same rules as the
+    /// file, without line numbers). [`crate::Supervisor::start`] calls it.
+    pub fn validate(&self) -> Result<(), PipelineError> {
+        let ctx = Ctx {
+            origin: &self.origin,
+            text: None,
+        };
+        check_prefix(&ctx, "bus.prefix".into(), &self.bus_prefix, None)?;
+        check_range(
+            &ctx,
+            "supervisor.ready_timeout_ms".into(),
+            dur_ms(self.ready_timeout),
+            None,
+            1,
+            MAX_READY_TIMEOUT_MS,
+            "ms",
+        )?;
+        check_range(
+            &ctx,
+            "supervisor.stop_grace_ms".into(),
+            dur_ms(self.stop_grace),
+            None,
+            0,
+            MAX_STOP_GRACE_MS,
+            "ms",
+        )?;
+        if self.services.is_empty() {
+            return Err(ctx.invalid(None, "service".into(), "the pipeline has no service".into()));
+        }
+        let mut seen: HashMap<&str, usize> = HashMap::new();
+        for (i, s) in self.services.iter().enumerate() {
+            let f = |name: &str| format!("service[{i}].{name}");
+            check_name(&ctx, f("name"), &s.name, None)?;
+            if let Some(first) = seen.insert(&s.name, i) {
+                return Err(ctx.invalid(
+                    None,
+                    f("name"),
+                    format!(
+                        "duplicate service name {:?} (also service[{first}])",
+                        s.name
+                    ),
+                ));
+            }
+            check_text(&ctx, f("command"), &s.command, None, true)?;
+            for (j, a) in s.args.iter().enumerate() {
+                check_text(&ctx, format!("service[{i}].args[{j}]"), a, None, false)?;
+            }
+            for (k, v) in &s.env {
+                check_env_key(&ctx, format!("service[{i}].env.{k}"), k, None)?;
+                check_text(&ctx, format!("service[{i}].env.{k}"), v, None, false)?;
+            }
+            let delay = dur_ms(s.restart_delay);
+            let max_delay = dur_ms(s.max_restart_delay);
+            check_range(
+                &ctx,
+                f("restart_delay_ms"),
+                delay,
+                None,
+                1,
+                MAX_DELAY_MS,
+                "ms",
+            )?;
+            check_range(
+                &ctx,
+                f("max_restart_delay_ms"),
+                max_delay,
+                None,
+                delay,
+                MAX_DELAY_MS,
+                "ms",
+            )?;
+            check_range(
+                &ctx,
+                f("restart_window_s"),
+                s.restart_window.as_secs(),
+                None,
+                1,
+                MAX_WINDOW_S,
+                "s",
+            )?;
+        }
+        Ok(())
+    }
+
+    /// The service called `name`.
+    pub fn service(&self, name: &str) -> Option<&ServiceSpec> {
+        self.services.iter().find(|s| s.name == name)
+    }
+
+    /// The log file of service `name`: `<log_dir>/<name>.log`.
+    pub fn log_path(&self, name: &str) -> PathBuf {
+        self.log_dir.join(format!("{name}.log"))
+    }
+}
+
+fn dur_ms(d: Duration) -> u64 {
+    u64::try_from(d.as_millis()).unwrap_or(u64::MAX)
+}
+
+/// Turns a toml/serde error into one naming the origin, the line/column and the field.
+fn syntax_error(origin: &str, text: &str, e: toml::de::Error) -> PipelineError {
+    let span = e.span();
+    let message = e.message().trim().to_string();
+    // Without the input, toml's Display appends "in `a.b.c`": the key path of the error.
+    let mut bare = e.clone();
+    bare.set_input(None);
+    let bare = bare.to_string();
+    let keys = bare
+        .lines()
+        .rev()
+        .find_map(|l| l.strip_prefix("in `").and_then(|r| r.strip_suffix('`')))
+        .map(str::to_string);
+    // "unknown field `x`" / "missing field `x`": the field is inside the reported table.
+    let named = ["unknown field `", "missing field `"].iter().find_map(|p| {
+        message
+            .strip_prefix(p)
+            .and_then(|r| r.split('`').next())
+            .map(str::to_string)
+    });
+    let mut field = match (keys, named) {
+        (Some(k), Some(n)) => Some(format!("{k}.{n}")),
+        (Some(k), None) => Some(k),
+        (None, Some(n)) => Some(n),
+        (None, None) => None,
+    };
+    // Add the array index of the [[service]] table the error is in.
+    if let (Some(f), Some(s)) = (&field, &span)
+        && (f == "service" || f.starts_with("service."))
+        && let Some(index) = service_index_at(text, s.start)
+    {
+        field = Some(format!("service[{index}]{}", &f["service".len()..]));
+    }
+    PipelineError::Syntax {
+        origin: origin.to_string(),
+        location: span.map(|s| Location::of_offset(text, s.start)),
+        field,
+        message,
+    }
+}
+
+/// Index of the `[[service]]` table containing byte `offset` (the number of such headers
+/// before it, minus one).
+fn service_index_at(text: &str, offset: usize) -> Option<usize> {
+    let mut end = offset.min(text.len());
+    while !text.is_char_boundary(end) {
+        end -= 1;
+    }
+    // A header that starts at or before the offset counts: a span may point at the header.
+    let line_end = text[end..].find('\n').map_or(text.len(), |i| end + i);
+    let n = text[..line_end]
+        .lines()
+        .filter(|l| {
+            let compact: String = l.chars().filter(|c| !c.is_whitespace()).collect();
+            compact.starts_with("[[service]]")
+        })
+        .count();
+    n.checked_sub(1)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn service_index_counts_headers() {
+        let t = "[supervisor]\n[[service]]\nname='a'\n[[ service ]]\nname='b'\n";
+        assert_eq!(service_index_at(t, 3), None);
+        assert_eq!(service_index_at(t, t.find("'a'").unwrap()), Some(0));
+        assert_eq!(service_index_at(t, t.find("'b'").unwrap()), Some(1));
+        assert_eq!(service_index_at(t, t.find("[[ service").unwrap()), Some(1));
+    }
+
+    #[test]
+    fn policy_decisions() {
+        assert!(!RestartPolicy::Never.restarts_after(true));
+        assert!(RestartPolicy::OnFailure.restarts_after(true));
+        assert!(!RestartPolicy::OnFailure.restarts_after(false));
+        assert!(RestartPolicy::Always.restarts_after(false));
+    }
+
+    #[test]
+    fn max_delay_defaults_to_at_least_the_first_delay() {
+        let p = Pipeline::from_str(
+            "[[service]]\nname='a'\ncommand='x'\nrestart_delay_ms = 9000\n",
+            "/tmp/p.toml",
+        )
+        .unwrap();
+        assert_eq!(p.services[0].max_restart_delay, Duration::from_millis(9000));
+        assert_eq!(p.base_dir, PathBuf::from("/tmp"));
+        assert_eq!(p.log_dir, PathBuf::from("/tmp/logs"));
+        p.validate().unwrap();
+    }
+}

@@ -1,0 +1,160 @@
+//! The `exo-supervisor` binary end to end.
+
+mod common;
+
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use common::{TempDir, alive, esrch, unique_prefix, wait_for};
+
+const BIN: &str = env!("CARGO_BIN_EXE_exo-supervisor");
+const LIMIT: Duration = Duration::from_secs(30);
+
+fn write_pipeline(dir: &TempDir, services: &str) -> std::path::PathBuf {
+    let p = dir.path().join("pipeline.toml");
+    std::fs::write(
+        &p,
+        format!(
+            "[bus]\nprefix = \"{}\"\n[supervisor]\nstop_grace_ms = 500\n{services}",
+            unique_prefix()
+        ),
+    )
+    .unwrap();
+    p
+}
+
+const SERVICE: &str = "[[service]]\nname = \"svc\"\ncommand = \"sh\"\nargs = [\"-c\", 'echo $$ > up; echo ready $$ >&$EXO_READY_FD; exec sleep 60']\n";
+
+fn wait_exit(child: &mut std::process::Child) -> std::process::ExitStatus {
+    let t0 = Instant::now();
+    loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            return s;
+        }
+        assert!(t0.elapsed() < LIMIT, "exo-supervisor did not exit");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+#[test]
+fn help_and_check() {
+    let out = Command::new(BIN).arg("--help").output().unwrap();
+    assert!(out.status.success());
+    let help = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        help.contains("--pipeline") && help.contains("--duration"),
+        "{help}"
+    );
+
+    let dir = TempDir::new("bin-check");
+    let p = write_pipeline(&dir, SERVICE);
+    let out = Command::new(BIN)
+        .arg("--pipeline")
+        .arg(&p)
+        .arg("--check")
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{out:?}");
+    assert!(String::from_utf8_lossy(&out.stdout).contains("svc"));
+    assert!(
+        !dir.path().join("up").exists(),
+        "--check must not start anything"
+    );
+
+    let p = write_pipeline(
+        &dir,
+        "[[service]]\nname = \"x\"\ncommand = \"exo-nonexistent-cmd\"\n",
+    );
+    let out = Command::new(BIN)
+        .arg("--pipeline")
+        .arg(&p)
+        .arg("--check")
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+}
+
+#[test]
+fn bad_file_fails_with_file_and_line() {
+    let dir = TempDir::new("bin-bad");
+    let p = write_pipeline(
+        &dir,
+        "[[service]]\nname = \"x\"\ncommand = \"sh\"\nrestart = \"maybe\"\n",
+    );
+    let out = Command::new(BIN)
+        .arg("--pipeline")
+        .arg(&p)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains(&format!("{}:8:", p.display())) && err.contains("service[0].restart"),
+        "{err}"
+    );
+}
+
+#[test]
+fn duration_run_stops_cleanly_with_exit_0() {
+    let dir = TempDir::new("bin-duration");
+    let p = write_pipeline(&dir, SERVICE);
+    let out = Command::new(BIN)
+        .arg("--pipeline")
+        .arg(&p)
+        .args(["--duration", "0.3"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{out:?}");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("svc running pid"), "{stdout}");
+    assert!(stdout.contains("stopped svc"), "{stdout}");
+    let pid: u32 = dir.read("up").trim().parse().unwrap();
+    assert!(esrch(pid));
+}
+
+#[test]
+fn sigterm_is_a_requested_stop() {
+    let dir = TempDir::new("bin-term");
+    let p = write_pipeline(&dir, SERVICE);
+    let stdout = std::fs::File::create(dir.path().join("stdout")).unwrap();
+    let mut child = Command::new(BIN)
+        .arg("--pipeline")
+        .arg(&p)
+        .stdout(Stdio::from(stdout))
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    wait_for(LIMIT, "the first status line", || {
+        dir.read("stdout").contains("svc running")
+    });
+    let pid: u32 = dir.read("up").trim().parse().unwrap();
+    // SAFETY: signalling our own child.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let status = wait_exit(&mut child);
+    assert!(status.success(), "{status:?}");
+    assert!(esrch(pid), "service survived the supervisor's stop");
+    assert!(dir.read("stdout").contains("stopped svc"));
+}
+
+#[test]
+fn sigkilled_supervisor_leaves_no_orphans() {
+    let dir = TempDir::new("bin-kill");
+    let p = write_pipeline(&dir, SERVICE);
+    let mut child = Command::new(BIN)
+        .arg("--pipeline")
+        .arg(&p)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    wait_for(LIMIT, "the service", || !dir.read("up").trim().is_empty());
+    let pid: u32 = dir.read("up").trim().parse().unwrap();
+    assert!(alive(pid));
+    child.kill().unwrap(); // SIGKILL: no chance to stop anything
+    child.wait().unwrap();
+    wait_for(
+        LIMIT,
+        "PR_SET_PDEATHSIG to end the orphaned service",
+        || !alive(pid),
+    );
+}

@@ -1,0 +1,118 @@
+//! Helpers shared by the integration tests: private temp dirs, unique bus prefixes, polling.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::{Duration, Instant};
+
+use exo_supervisor::{Pipeline, Supervisor, SupervisorEvent};
+
+static COUNTER: AtomicU32 = AtomicU32::new(0);
+
+/// A directory of its own for one test, removed on drop.
+pub struct TempDir(pub PathBuf);
+
+impl TempDir {
+    pub fn new(test: &str) -> Self {
+        let n = COUNTER.fetch_add(1, Ordering::SeqCst);
+        let dir = std::env::temp_dir().join(format!("exo-sup-{test}-{}-{n}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        Self(dir)
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.0
+    }
+
+    pub fn read(&self, rel: &str) -> String {
+        std::fs::read_to_string(self.0.join(rel)).unwrap_or_default()
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// A bus prefix no other test (or run) uses.
+pub fn unique_prefix() -> String {
+    let n = COUNTER.fetch_add(1, Ordering::SeqCst);
+    format!("exo_suptest_{}_{n}_", std::process::id())
+}
+
+/// Writes `[bus]` + `[supervisor]` + `services` into `<dir>/pipeline.toml` and loads it.
+pub fn pipeline(dir: &TempDir, supervisor: &str, services: &str) -> Pipeline {
+    let text = format!(
+        "[bus]\nprefix = \"{}\"\n[supervisor]\nlog_dir = \"logs\"\n{supervisor}\n{services}",
+        unique_prefix()
+    );
+    let path = dir.path().join("pipeline.toml");
+    std::fs::write(&path, text).unwrap();
+    Pipeline::from_file(&path).unwrap()
+}
+
+/// Polls until `done` holds for the events seen so far; panics after `limit`.
+pub fn poll_until(
+    sup: &mut Supervisor,
+    limit: Duration,
+    mut done: impl FnMut(&[SupervisorEvent]) -> bool,
+) -> Vec<SupervisorEvent> {
+    let t0 = Instant::now();
+    let mut seen = Vec::new();
+    loop {
+        seen.extend(sup.poll().unwrap());
+        if done(&seen) {
+            return seen;
+        }
+        assert!(
+            t0.elapsed() < limit,
+            "condition not reached within {limit:?}; events: {seen:#?}; status: {:#?}",
+            sup.status()
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// Whether a process with this pid exists (a zombie counts as gone).
+pub fn alive(pid: u32) -> bool {
+    // SAFETY: signal 0 only checks existence.
+    let r = unsafe { libc::kill(pid as libc::pid_t, 0) };
+    if r != 0 {
+        return std::io::Error::last_os_error().raw_os_error() != Some(libc::ESRCH);
+    }
+    // Exists: maybe an orphaned zombie nobody reaps (containers without an init).
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+    let state = stat
+        .rsplit(')')
+        .next()
+        .and_then(|r| r.split_whitespace().next());
+    state != Some("Z")
+}
+
+/// Whether `kill(pid, 0)` fails with ESRCH (the process is gone and reaped).
+pub fn esrch(pid: u32) -> bool {
+    // SAFETY: signal 0 only checks existence.
+    let r = unsafe { libc::kill(pid as libc::pid_t, 0) };
+    r != 0 && std::io::Error::last_os_error().raw_os_error() == Some(libc::ESRCH)
+}
+
+/// Waits until `cond` holds; panics after `limit`.
+pub fn wait_for(limit: Duration, what: &str, mut cond: impl FnMut() -> bool) {
+    let t0 = Instant::now();
+    while !cond() {
+        assert!(t0.elapsed() < limit, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// Pids from the `=== start #N pid P at ...` headers of a log.
+pub fn started_pids(log: &str) -> Vec<u32> {
+    log.lines()
+        .filter_map(|l| l.strip_prefix("=== start #"))
+        .filter_map(|l| l.split(" pid ").nth(1))
+        .filter_map(|l| l.split_whitespace().next())
+        .filter_map(|p| p.parse().ok())
+        .collect()
+}
