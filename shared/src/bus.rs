@@ -246,6 +246,17 @@ impl<T: Payload> Pub<T> {
     /// CLOCK_MONOTONIC time as the last write before the send, so publish stamps exclude the
     /// copy.
     pub fn send_stamped(&self, value: T, stamp: impl FnOnce(&mut T, u64)) -> Result<(), BusError> {
+        self.send_stamped_quiet(value, stamp)?;
+        self.notify()
+    }
+
+    /// Like [`Pub::send_stamped`] without waking the subscribers: for a burst of samples, send
+    /// them all and then [`Pub::notify`] once.
+    pub fn send_stamped_quiet(
+        &self,
+        value: T,
+        stamp: impl FnOnce(&mut T, u64),
+    ) -> Result<(), BusError> {
         let sample = self
             .publisher
             .loan_uninit()
@@ -253,6 +264,11 @@ impl<T: Payload> Pub<T> {
         let mut sample = sample.write_payload(value);
         stamp(sample.payload_mut(), clock::now_ns());
         sample.send().map_err(|e| svc_err("send", self.name, e))?;
+        Ok(())
+    }
+
+    /// Wakes the subscribers.
+    pub fn notify(&self) -> Result<(), BusError> {
         self.notifier
             .notify()
             .map_err(|e| svc_err("notify", self.name, e))?;

@@ -1,7 +1,14 @@
-//! Sensor acquisition: sources of raw IMU and insole samples.
+//! Sensor acquisition: the sources of raw IMU and insole samples.
 //!
-//! * [`sim`]: the built-in simulated subject (gait model, sensors, radio);
-//! * replay of a dataset or a raw recording;
-//! * hardware drivers (their own issue).
+//! * [`sim`]: the built-in simulated subject (gait model, sensors, radio), the default;
+//! * [`replay`]: a dataset replayed into the pipeline, in real time or faster;
+//! * hardware drivers (TSND151 over serial, BLE devices) publish the same samples.
+//!
+//! Whatever the source, the service publishes [`exo_shared::ImuSample`] and
+//! [`exo_shared::PlantarSample`] at their native rates, in the order a radio would deliver them,
+//! each stamped with the host time it was received; the rest of the pipeline cannot tell the
+//! sources apart.
 
+pub mod publish;
+pub mod replay;
 pub mod sim;

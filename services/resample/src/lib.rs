@@ -199,6 +199,9 @@ pub struct Resampler {
     imu: Vec<Stream<IMU_CHANNELS>>,
     plantar: Vec<Stream<MAX_CELLS>>,
     next_index: Option<u64>,
+    /// Receipt time of the first sample: streams that have not spoken are waited for until
+    /// `max_wait` after it, so the first frame has every stream that exists.
+    first_recv: Option<u64>,
     stats: Stats,
 }
 
@@ -215,6 +218,7 @@ impl Resampler {
                 .collect(),
             cfg,
             next_index: None,
+            first_recv: None,
             stats: Stats::default(),
         }
     }
@@ -251,6 +255,7 @@ impl Resampler {
         };
         if stream.push(p, &mut self.stats) {
             self.stats.imu_samples += 1;
+            self.first_recv.get_or_insert(s.t_recv_ns);
         }
     }
 
@@ -270,6 +275,7 @@ impl Resampler {
         };
         if stream.push(p, &mut self.stats) {
             self.stats.plantar_samples += 1;
+            self.first_recv.get_or_insert(s.t_recv_ns);
         }
     }
 
@@ -280,13 +286,23 @@ impl Resampler {
             .map(|k| k * FRAME_PERIOD_NS + self.cfg.max_wait_ns)
     }
 
-    fn start_index(&self) -> Option<u64> {
-        // Start once every IMU has spoken, at the first grid time all of them have reached.
+    fn start_index(&self, now_ns: u64) -> Option<u64> {
+        // Start once every IMU has spoken, and every insole too unless `max_wait` passed
+        // without one (IMU-only operation), at the first grid time all of them have reached.
         let mut latest_first = 0u64;
         for s in &self.imu {
             if s.len == 0 {
                 return None;
             }
+            latest_first = latest_first.max(s.get(0).t);
+        }
+        let waited = self
+            .first_recv
+            .is_some_and(|t| now_ns >= t + self.cfg.max_wait_ns);
+        if !waited && self.plantar.iter().any(|s| s.len == 0) {
+            return None;
+        }
+        for s in self.plantar.iter().filter(|s| s.len > 0) {
             latest_first = latest_first.max(s.get(0).t);
         }
         Some(latest_first.div_ceil(FRAME_PERIOD_NS))
@@ -296,7 +312,7 @@ impl Resampler {
     /// until it returns false after every batch of pushes (and when the deadline passes).
     pub fn poll(&mut self, now_ns: u64, out: &mut Frame) -> bool {
         if self.next_index.is_none() {
-            match self.start_index() {
+            match self.start_index(now_ns) {
                 Some(k) => self.next_index = Some(k),
                 None => return false,
             }
@@ -566,7 +582,8 @@ mod tests {
             r.push_imu(&imu(1, n, t0 + n * MS, t0 + n * MS, 1.0));
         }
         let mut got = 0;
-        while r.poll(t0 + 30 * MS, &mut out) {
+        // (IMU only: the start waits max_wait for insoles that never come)
+        while r.poll(t0 + 65 * MS, &mut out) {
             got += 1;
         }
         assert_eq!(got, 3); // t0, +10, +20 ms

@@ -1,0 +1,53 @@
+//! The bus wrappers against real iceoryx2 shared memory, on a prefix of this test's own.
+
+use std::time::Duration;
+
+use bytemuck::Zeroable;
+use exo_shared::bus::{Bus, config_for};
+use exo_shared::payload::Frame;
+use exo_shared::topics;
+
+fn prefix(tag: &str) -> String {
+    format!("b{:06x}{tag}_", std::process::id() & 0xff_ffff)
+}
+
+#[test]
+fn publish_wake_and_drain_in_order() {
+    let p = prefix("a");
+    let bus = Bus::open_with_prefix("bus-test", &p).unwrap();
+    let sub = bus.subscriber(&topics::FRAMES).unwrap();
+    let obs = bus.observer(&topics::FRAMES, 4).unwrap();
+    let publ = bus.publisher(&topics::FRAMES).unwrap();
+    for i in 0..10u64 {
+        let mut f = Frame::zeroed();
+        f.index = i;
+        publ.send_stamped(f, |f, t| f.t_pub_ns = t).unwrap();
+    }
+    sub.wait(Duration::from_millis(100)).unwrap();
+    let mut got = vec![];
+    let d = sub.drain(|f| got.push((f.index, f.t_pub_ns))).unwrap();
+    assert_eq!(d.samples, 10);
+    assert_eq!(got.iter().map(|g| g.0).collect::<Vec<_>>(), (0..10).collect::<Vec<_>>());
+    assert!(got.iter().all(|g| g.1 > 0), "publish stamp set");
+    // the observer's small buffer kept only the newest samples: it lost the old ones and
+    // the publisher was never blocked
+    let mut seen = vec![];
+    obs.drain(|f| seen.push(f.index)).unwrap();
+    assert_eq!(seen, vec![6, 7, 8, 9]);
+    drop((sub, obs, publ, bus));
+    for e in std::fs::read_dir("/dev/shm").unwrap().flatten() {
+        let n = e.file_name().to_string_lossy().to_string();
+        if n.starts_with(&p) {
+            let _ = std::fs::remove_file(e.path());
+        }
+    }
+}
+
+#[test]
+fn bad_prefix_is_refused() {
+    assert!(config_for("").is_err());
+    assert!(config_for("a/b").is_err());
+    assert!(config_for("ok_1.x-").is_ok());
+    let e = Bus::open_with_prefix("x", "bad prefix").err().unwrap().to_string();
+    assert!(e.contains("bad prefix"), "{e}");
+}
