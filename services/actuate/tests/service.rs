@@ -1,0 +1,353 @@
+//! The `exo-actuate` binary with its emulated board, on a bus of its own (unique
+//! `EXO_BUS_PREFIX`): readiness, predictions turned into assists, STOP and exit 0 on SIGTERM.
+//! Every child is killed and reaped when a test ends, whatever happens.
+
+use std::io::Read;
+use std::os::fd::{AsRawFd, FromRawFd, OwnedFd};
+use std::os::unix::process::CommandExt;
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use bytemuck::Zeroable;
+
+use exo_actuate::scheduler::safe_reason;
+use exo_shared::bus::{Bus, Sub};
+use exo_shared::payload::{
+    ActuatorEvent, AssistCommand, FRAME_PERIOD_NS, Prediction, actuator_event, event, role,
+};
+use exo_shared::{clock, ready, topics};
+
+const WAIT: Duration = Duration::from_secs(20);
+
+fn unique_prefix() -> String {
+    format!("t{:08x}_", rand::random::<u32>())
+}
+
+/// A running `exo-actuate`; killed and reaped on drop if still alive.
+struct Service {
+    child: Option<Child>,
+    stderr: Arc<Mutex<String>>,
+    reader: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Service {
+    /// Starts the binary and waits for its readiness line.
+    fn start(prefix: &str, extra: &[&str]) -> Self {
+        // The readiness pipe is close-on-exec, so that children of tests running in parallel
+        // do not inherit it; only this child gets the write end, cleared in `pre_exec`.
+        let mut fds = [0i32; 2];
+        // SAFETY: `fds` is a valid array of two ints.
+        assert_eq!(
+            unsafe { libc::pipe2(fds.as_mut_ptr(), libc::O_CLOEXEC) },
+            0,
+            "pipe2"
+        );
+        // SAFETY: both descriptors were just created and are owned here only.
+        let (rd, wr) = unsafe { (OwnedFd::from_raw_fd(fds[0]), OwnedFd::from_raw_fd(fds[1])) };
+        let wr_fd = fds[1];
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_exo-actuate"));
+        cmd.args(["--board", "emulated"])
+            .args(extra)
+            .env(exo_shared::bus::PREFIX_ENV, prefix)
+            .env(ready::READY_FD_ENV, wr_fd.to_string())
+            .env("RUST_LOG", "debug")
+            .env("NO_COLOR", "1")
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped());
+        // SAFETY: only async-signal-safe fcntl between fork and exec.
+        unsafe {
+            cmd.pre_exec(move || {
+                if libc::fcntl(wr_fd, libc::F_SETFD, 0) == -1 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                Ok(())
+            });
+        }
+        let mut child = cmd.spawn().expect("spawn exo-actuate");
+        drop(wr);
+        let stderr = Arc::new(Mutex::new(String::new()));
+        let mut pipe = child.stderr.take().unwrap();
+        let sink = stderr.clone();
+        let reader = std::thread::spawn(move || {
+            let mut buf = [0u8; 4096];
+            while let Ok(n) = pipe.read(&mut buf) {
+                if n == 0 {
+                    break;
+                }
+                sink.lock()
+                    .unwrap()
+                    .push_str(&String::from_utf8_lossy(&buf[..n]));
+            }
+        });
+        let svc = Self {
+            child: Some(child),
+            stderr,
+            reader: Some(reader),
+        };
+        let line = read_ready_line(rd);
+        assert!(
+            line.starts_with("ready "),
+            "no readiness line within {WAIT:?} (got {line:?}); stderr:\n{}",
+            svc.stderr()
+        );
+        svc
+    }
+
+    fn pid(&self) -> i32 {
+        self.child.as_ref().unwrap().id() as i32
+    }
+
+    fn signal(&self, sig: i32) {
+        // SAFETY: plain kill(2) on our own child.
+        assert_eq!(unsafe { libc::kill(self.pid(), sig) }, 0);
+    }
+
+    /// Waits for the child to exit.
+    fn wait(&mut self) -> ExitStatus {
+        let deadline = Instant::now() + WAIT;
+        let child = self.child.as_mut().unwrap();
+        loop {
+            if let Some(status) = child.try_wait().expect("try_wait") {
+                self.child = None;
+                if let Some(r) = self.reader.take() {
+                    let _ = r.join();
+                }
+                return status;
+            }
+            assert!(
+                Instant::now() < deadline,
+                "exo-actuate did not exit within {WAIT:?}"
+            );
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
+    fn stderr(&self) -> String {
+        self.stderr.lock().unwrap().clone()
+    }
+}
+
+impl Drop for Service {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// Reads the readiness line, giving up after [`WAIT`] or when the child closes the pipe.
+fn read_ready_line(rd: OwnedFd) -> String {
+    let fd = rd.as_raw_fd();
+    let deadline = Instant::now() + WAIT;
+    let mut file = std::fs::File::from(rd);
+    let mut line = Vec::new();
+    while !line.ends_with(b"\n") {
+        let left = deadline
+            .saturating_duration_since(Instant::now())
+            .as_millis() as i32;
+        if left == 0 {
+            break;
+        }
+        let mut pfd = libc::pollfd {
+            fd,
+            events: libc::POLLIN,
+            revents: 0,
+        };
+        // SAFETY: one valid pollfd.
+        if unsafe { libc::poll(&mut pfd, 1, left) } <= 0 {
+            break;
+        }
+        let mut buf = [0u8; 64];
+        match file.read(&mut buf) {
+            Ok(0) | Err(_) => break,
+            Ok(n) => line.extend_from_slice(&buf[..n]),
+        }
+    }
+    String::from_utf8_lossy(&line).into_owned()
+}
+
+fn drain<T: exo_shared::bus::Payload>(sub: &Sub<T>, out: &mut Vec<T>) {
+    sub.drain(|x| out.push(*x)).expect("drain");
+}
+
+#[test]
+fn help_works() {
+    let out = Command::new(env!("CARGO_BIN_EXE_exo-actuate"))
+        .arg("--help")
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout);
+    for flag in [
+        "--config",
+        "--board",
+        "--baud",
+        "--t-dr-ms",
+        "--board-t-dr-ms",
+    ] {
+        assert!(text.contains(flag), "{flag} missing from --help:\n{text}");
+    }
+}
+
+#[test]
+fn bad_configuration_is_refused_with_the_field_name() {
+    let dir = std::env::temp_dir().join(format!("exo-actuate-{}", unique_prefix()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("bad.toml");
+    std::fs::write(&path, "intensity = 3.0\n").unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_exo-actuate"))
+        .arg("--config")
+        .arg(&path)
+        .env(exo_shared::bus::PREFIX_ENV, unique_prefix())
+        .output()
+        .unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("intensity"), "{err}");
+}
+
+#[test]
+fn sigterm_sends_stop_and_exits_zero() {
+    let prefix = unique_prefix();
+    let mut svc = Service::start(&prefix, &[]);
+    let bus = Bus::open_with_prefix("test-observer", &prefix).unwrap();
+    let events = bus.observer(&topics::ACTUATOR_EVENTS, 64).unwrap();
+    std::thread::sleep(Duration::from_millis(200));
+    svc.signal(libc::SIGTERM);
+    let status = svc.wait();
+    let log = svc.stderr();
+    assert!(status.success(), "exit {status:?}; stderr:\n{log}");
+    assert!(log.contains("STOP sent to the board"), "{log}");
+    assert!(
+        log.contains("the board acknowledged the final STOP"),
+        "{log}"
+    );
+    let mut evs = Vec::new();
+    drain(&events, &mut evs);
+    let stopped: Vec<&ActuatorEvent> = evs
+        .iter()
+        .filter(|e| e.kind == actuator_event::STOPPED)
+        .collect();
+    assert!(
+        stopped.iter().any(|e| e.status == safe_reason::SHUTDOWN),
+        "no STOPPED(shutdown) event: {evs:?}"
+    );
+    // The board acknowledged it (the reader thread publishes ACKED for STOP).
+    assert!(
+        evs.iter()
+            .any(|e| e.kind == actuator_event::ACKED && e.cmd_seq == 0),
+        "{evs:?}"
+    );
+}
+
+#[test]
+fn predictions_become_timed_assists() {
+    let prefix = unique_prefix();
+    let mut svc = Service::start(&prefix, &["--t-dr-ms", "60"]);
+    let bus = Bus::open_with_prefix("test-predictor", &prefix).unwrap();
+    let publisher = bus.publisher(&topics::PREDICTIONS).unwrap();
+    let events = bus.observer(&topics::ACTUATOR_EVENTS, 256).unwrap();
+    let commands = bus.observer(&topics::COMMANDS, 16).unwrap();
+
+    // 100 Hz predictions, a left swing onset predicted every 50 frames (500 ms, above the
+    // 400 ms rate limit), 200 ms ahead; each prediction is also published a second time, as by a
+    // second predictor during a live swap. A loaded machine may stall this loop long enough for
+    // the actuator's watchdog to drop an onset (that is its job), so the stream goes on until one
+    // assist has completed, up to 10 s.
+    let start = clock::now_ns();
+    let mut evs = Vec::new();
+    let mut cmds = Vec::new();
+    let mut onsets = Vec::new();
+    let mut published = 0u64;
+    let mut done_at = None;
+    for k in 0..1000u64 {
+        let t_frame = start + k * FRAME_PERIOD_NS;
+        clock::sleep_until_ns(t_frame + 5_000_000);
+        let mut p = Prediction::zeroed();
+        p.frame_index = t_frame / FRAME_PERIOD_NS;
+        p.t_frame_ns = t_frame;
+        p.horizon = 20;
+        p.t_target_ns = t_frame + 20 * FRAME_PERIOD_NS;
+        p.predictor_id = 1;
+        p.role = role::ACTIVE;
+        if k % 50 == 20 {
+            p.events = event::SWING_ONSET_LEFT;
+            onsets.push((p.frame_index, p.t_target_ns));
+        }
+        publisher.send(p).unwrap();
+        p.predictor_id = 2;
+        publisher.send(p).unwrap();
+        published += 1;
+        drain(&events, &mut evs);
+        drain(&commands, &mut cmds);
+        if done_at.is_none() && evs.iter().any(|e| e.kind == actuator_event::DONE) {
+            done_at = Some(k);
+        }
+        if done_at.is_some_and(|d| k >= d + 10) {
+            break;
+        }
+    }
+    svc.signal(libc::SIGINT);
+    let status = svc.wait();
+    let log = svc.stderr();
+    assert!(status.success(), "exit {status:?}; stderr:\n{log}");
+    drain(&events, &mut evs);
+    drain(&commands, &mut cmds);
+
+    let kinds: Vec<&str> = evs
+        .iter()
+        .map(|e| actuator_event::NAMES[e.kind as usize])
+        .collect();
+    assert!(!cmds.is_empty(), "no command: events {kinds:?}\n{log}");
+    for c in &cmds {
+        let &(_, t_target) = onsets
+            .iter()
+            .find(|(f, _)| *f == c.frame_index)
+            .unwrap_or_else(|| panic!("command for a frame without onset: {c:?}"));
+        assert_eq!(c.side, 0);
+        assert_eq!(c.predictor_id, 1, "the first prediction of a frame wins");
+        assert_eq!(c.t_assist_ns, t_target);
+        assert_eq!(c.t_send_planned_ns, t_target - 60_000_000);
+        assert!(c.t_written_ns >= c.t_send_planned_ns, "never early");
+        assert_eq!(c.duration_ms, 100);
+    }
+    // The command whose assist completed has the whole chain of events.
+    let done = evs
+        .iter()
+        .find(|e| e.kind == actuator_event::DONE)
+        .unwrap_or_else(|| panic!("no DONE: {kinds:?}\n{log}"));
+    let c: &AssistCommand = cmds
+        .iter()
+        .find(|c| c.seq == done.cmd_seq)
+        .expect("DONE names a published command");
+    for kind in [
+        actuator_event::RESUMED,
+        actuator_event::SENT,
+        actuator_event::ACKED,
+        actuator_event::STARTED,
+    ] {
+        assert!(
+            evs.iter()
+                .any(|e| e.kind == kind && (kind == actuator_event::RESUMED || e.cmd_seq == c.seq)),
+            "no {} event for command {}: {kinds:?}\n{log}",
+            actuator_event::NAMES[kind as usize],
+            c.seq
+        );
+    }
+    let started = evs
+        .iter()
+        .find(|e| e.kind == actuator_event::STARTED && e.cmd_seq == c.seq)
+        .unwrap();
+    assert_ne!(
+        started.t_board_host_ns, 0,
+        "board time mapped onto the host clock"
+    );
+    assert!(
+        log.contains(&format!("duplicates={published}")),
+        "{published} duplicates expected:\n{log}"
+    );
+}
