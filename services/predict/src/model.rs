@@ -1,1 +1,1360 @@
-//! (being written)
+//! The model file: the paper's network (one LSTM layer + fully connected layers) as safetensors.
+//!
+//! The tensor names and the gate order are PyTorch's, so a model trained in PyTorch as
+//! `lstm = nn.LSTM(I, H, batch_first=True)` plus `fc = nn.Sequential(Linear, ReLU, Linear, ...)`
+//! and saved with `safetensors.torch.save_file(model.state_dict(), path, metadata=...)` loads as
+//! it is:
+//!
+//! | tensor               | shape     | note                                          |
+//! |----------------------|-----------|-----------------------------------------------|
+//! | `lstm.weight_ih_l0`  | [4H, I]   | gate blocks in order i, f, g, o                |
+//! | `lstm.weight_hh_l0`  | [4H, H]   |                                               |
+//! | `lstm.bias_ih_l0`    | [4H]      |                                               |
+//! | `lstm.bias_hh_l0`    | [4H]      |                                               |
+//! | `fc.<j>.weight`      | [out, in] | any integer indices, applied in numeric order |
+//! | `fc.<j>.bias`        | [out]     |                                               |
+//!
+//! All tensors are F32. ReLU is applied to the LSTM's last hidden state and after every FC layer
+//! except the last (the paper's 32 → ReLU → 16 → ReLU → 2k). [`Model::save`] writes the FC
+//! layers as `fc.0`, `fc.2`, `fc.4`, … (the names `nn.Sequential` gives when ReLU modules sit at
+//! the odd indices).
+//!
+//! The safetensors `__metadata__` map holds one key, [`METADATA_KEY`] (`exo.model`), whose value
+//! is the JSON of [`ModelMeta`]: window and horizon, input channel and output cell names in
+//! order, input normalisation, output scaling, force unit, the training data fingerprint, the
+//! training configuration and the test metrics.
+//!
+//! [`ModelFile::load`] refuses anything inconsistent with a message that names the file and the
+//! tensor or metadata field. [`Model::model_id`] is the FNV-1a 64 hash of the file bytes.
+
+use std::collections::{BTreeMap, HashMap};
+use std::fmt;
+use std::path::Path;
+
+use exo_shared::dataset::IMU_SUFFIXES;
+use exo_shared::payload::{FEET, IMU_CHANNELS, MAX_CELLS, MAX_IMUS, cell, side};
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use serde::{Deserialize, Serialize};
+
+/// The `__metadata__` key holding the JSON of [`ModelMeta`].
+pub const METADATA_KEY: &str = "exo.model";
+/// The metadata format version this code reads and writes.
+pub const FORMAT_VERSION: u32 = 1;
+/// Largest hidden size accepted (a guard against absurd files; the paper uses 32).
+pub const MAX_HIDDEN: usize = 1024;
+/// Largest window accepted, frames.
+pub const MAX_WINDOW: usize = 10_000;
+
+const W_IH: &str = "lstm.weight_ih_l0";
+const W_HH: &str = "lstm.weight_hh_l0";
+const B_IH: &str = "lstm.bias_ih_l0";
+const B_HH: &str = "lstm.bias_hh_l0";
+
+/// A model file that could not be read, written or accepted. Display: `<file>: <problem>`.
+#[derive(Debug, thiserror::Error)]
+#[error("{file}: {problem}")]
+pub struct ModelError {
+    /// The file (or `<in-memory model>` for a model built in memory).
+    pub file: String,
+    pub problem: ModelProblem,
+}
+
+/// What is wrong with a model file.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelProblem {
+    #[error("cannot read or write the file: {0}")]
+    Io(#[from] std::io::Error),
+    #[error("not a valid safetensors file (truncated or corrupt): {0}")]
+    Format(String),
+    #[error("tensor {name:?} is missing{hint}")]
+    MissingTensor { name: String, hint: String },
+    #[error("unexpected tensor {name:?}: {detail}")]
+    UnexpectedTensor { name: String, detail: String },
+    #[error("tensor {name:?} has shape {found:?}, expected {expected}")]
+    Shape {
+        name: String,
+        expected: String,
+        found: Vec<usize>,
+    },
+    #[error("tensor {name:?} has dtype {found}, expected F32")]
+    Dtype { name: String, found: String },
+    #[error("tensor {name:?} element {index} is {value} (weights must be finite)")]
+    NonFinite {
+        name: String,
+        index: usize,
+        value: f32,
+    },
+    #[error(
+        "no {METADATA_KEY:?} entry in the safetensors __metadata__ (the JSON with n, s, channels, normalisation)"
+    )]
+    MissingMetadata,
+    #[error("metadata {METADATA_KEY:?}: invalid JSON: {0}")]
+    MetadataJson(String),
+    #[error("metadata field {field:?}: {detail}")]
+    Metadata { field: String, detail: String },
+}
+
+impl ModelError {
+    fn new(file: &str, problem: ModelProblem) -> Self {
+        Self {
+            file: file.to_string(),
+            problem,
+        }
+    }
+}
+
+fn meta_err(field: impl Into<String>, detail: impl Into<String>) -> ModelProblem {
+    ModelProblem::Metadata {
+        field: field.into(),
+        detail: detail.into(),
+    }
+}
+
+/// Input normalisation: the network sees `(x - mean) / std` per input channel.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InputNorm {
+    pub mean: Vec<f32>,
+    pub std: Vec<f32>,
+}
+
+/// Output scaling: the network's output `z` is `mean + std * z` in [`ModelMeta::force_unit`]
+/// (or `scale * z` for the scale-only form).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum OutputScale {
+    MeanStd { mean: Vec<f32>, std: Vec<f32> },
+    Scale { scale: Vec<f32> },
+}
+
+impl OutputScale {
+    /// `(offset, gain)` per output: `force = offset + gain * z`.
+    pub fn offset_gain(&self) -> (Vec<f32>, Vec<f32>) {
+        match self {
+            OutputScale::MeanStd { mean, std } => (mean.clone(), std.clone()),
+            OutputScale::Scale { scale } => (vec![0.0; scale.len()], scale.clone()),
+        }
+    }
+
+    fn len_pair(&self) -> (usize, usize) {
+        match self {
+            OutputScale::MeanStd { mean, std } => (mean.len(), std.len()),
+            OutputScale::Scale { scale } => (scale.len(), scale.len()),
+        }
+    }
+}
+
+/// The JSON stored under [`METADATA_KEY`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelMeta {
+    /// [`FORMAT_VERSION`].
+    pub format: u32,
+    /// Window: frames of past input the network sees.
+    pub n: usize,
+    /// Horizon: the output is the force `s` frames after the window's last frame.
+    pub s: usize,
+    /// Frame rate the model was trained at (the pipeline's grid: 100 Hz).
+    #[serde(default = "default_rate")]
+    pub frame_rate_hz: f64,
+    /// Input channel names in network order: `<site>_<acc|gyr>_<x|y|z>`, whole 6-channel blocks
+    /// per IMU site in the dataset order (acc_x, acc_y, acc_z, gyr_x, gyr_y, gyr_z).
+    pub inputs: Vec<String>,
+    /// Output cell names in network order: `<left|right>_<heel|mid|toe|aux>`; any subset per
+    /// foot that includes the toe.
+    pub outputs: Vec<String>,
+    pub input_norm: InputNorm,
+    pub output_scale: OutputScale,
+    /// Unit of the network's (scaled) outputs: `N`, `kgf` or `lbf`. Predictions are always
+    /// returned in N.
+    #[serde(default = "default_unit")]
+    pub force_unit: String,
+    /// Fingerprint of the training data, a u64 as 16 hex digits.
+    pub data_fingerprint: String,
+    /// Training configuration (free JSON object).
+    #[serde(default = "empty_object")]
+    pub training: serde_json::Value,
+    /// Test metrics (free JSON object).
+    #[serde(default = "empty_object")]
+    pub metrics: serde_json::Value,
+}
+
+fn default_rate() -> f64 {
+    exo_shared::dataset::FRAME_RATE_HZ
+}
+fn default_unit() -> String {
+    "N".into()
+}
+fn empty_object() -> serde_json::Value {
+    serde_json::Value::Object(Default::default())
+}
+
+/// A u64 as the 16 lowercase hex digits used in [`ModelMeta::data_fingerprint`].
+pub fn fingerprint_hex(v: u64) -> String {
+    format!("{v:016x}")
+}
+
+impl ModelMeta {
+    /// The data fingerprint as a number (`0x` prefix accepted).
+    pub fn fingerprint(&self) -> Option<u64> {
+        let s = self.data_fingerprint.trim_start_matches("0x");
+        if s.is_empty() || s.len() > 16 {
+            return None;
+        }
+        u64::from_str_radix(s, 16).ok()
+    }
+
+    /// Input channel names for these IMU sites, in order.
+    pub fn input_names(sites: &[String]) -> Vec<String> {
+        sites
+            .iter()
+            .flat_map(|s| IMU_SUFFIXES.iter().map(move |c| format!("{s}_{c}")))
+            .collect()
+    }
+
+    /// Output names (`left_heel`, …) for a force mask (bit `foot * MAX_CELLS + slot`), in slot
+    /// order, left foot first.
+    pub fn output_names(mask: u32) -> Vec<String> {
+        let mut v = Vec::new();
+        for foot in 0..FEET {
+            for slot in 0..MAX_CELLS {
+                if mask & (1 << (foot * MAX_CELLS + slot)) != 0 {
+                    v.push(format!("{}_{}", side::NAMES[foot], cell::NAMES[slot]));
+                }
+            }
+        }
+        v
+    }
+}
+
+/// Parses `left_toe` into (foot, slot).
+pub fn parse_cell_name(name: &str) -> Option<(usize, usize)> {
+    let (f, c) = name.split_once('_')?;
+    let foot = side::NAMES.iter().position(|n| *n == f)?;
+    let slot = cell::NAMES.iter().position(|n| *n == c)?;
+    Some((foot, slot))
+}
+
+/// The LSTM layer, PyTorch layout (row-major, gate blocks i, f, g, o).
+#[derive(Debug, Clone, PartialEq)]
+pub struct LstmWeights {
+    /// Input size I.
+    pub input: usize,
+    /// Hidden size H.
+    pub hidden: usize,
+    /// [4H, I].
+    pub w_ih: Vec<f32>,
+    /// [4H, H].
+    pub w_hh: Vec<f32>,
+    /// [4H].
+    pub b_ih: Vec<f32>,
+    /// [4H].
+    pub b_hh: Vec<f32>,
+}
+
+/// One fully connected layer, PyTorch layout: `y = W x + b` with `W` [outputs, inputs].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Dense {
+    pub inputs: usize,
+    pub outputs: usize,
+    /// [outputs, inputs], row-major.
+    pub weight: Vec<f32>,
+    /// [outputs].
+    pub bias: Vec<f32>,
+}
+
+/// A validated model: weights, metadata and the derived channel/cell maps.
+#[derive(Debug, Clone)]
+pub struct Model {
+    meta: ModelMeta,
+    lstm: LstmWeights,
+    fc: Vec<Dense>,
+    /// (foot, slot) per output, network order.
+    cells: Vec<(usize, usize)>,
+    /// IMU site names in input order.
+    sites: Vec<String>,
+    /// Output offset and gain in N.
+    out_offset: Vec<f32>,
+    out_gain: Vec<f32>,
+    id: u64,
+}
+
+/// Namespace for loading model files.
+pub struct ModelFile;
+
+impl ModelFile {
+    /// Loads and validates a model file.
+    pub fn load(path: impl AsRef<Path>) -> Result<Model, ModelError> {
+        Model::load(path)
+    }
+}
+
+/// FNV-1a, 64 bit.
+pub fn fnv1a64(bytes: &[u8]) -> u64 {
+    let mut h = Fnv1a::new();
+    h.write(bytes);
+    h.finish()
+}
+
+/// Incremental FNV-1a 64 (used for model ids and data fingerprints).
+#[derive(Debug, Clone, Copy)]
+pub struct Fnv1a(u64);
+
+impl Default for Fnv1a {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Fnv1a {
+    pub const fn new() -> Self {
+        Self(0xcbf2_9ce4_8422_2325)
+    }
+    pub fn write(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.0 ^= b as u64;
+            self.0 = self.0.wrapping_mul(0x0000_0100_0000_01b3);
+        }
+    }
+    pub fn finish(&self) -> u64 {
+        self.0
+    }
+}
+
+const IN_MEMORY: &str = "<in-memory model>";
+
+impl Model {
+    /// Builds a model from its parts, validating everything [`ModelFile::load`] validates.
+    /// Its [`Model::model_id`] is the hash of the bytes [`Model::save`] would write.
+    pub fn new(meta: ModelMeta, lstm: LstmWeights, fc: Vec<Dense>) -> Result<Model, ModelError> {
+        let mut m = Self::validate(meta, lstm, fc).map_err(|p| ModelError::new(IN_MEMORY, p))?;
+        let bytes = m.to_bytes().map_err(|p| ModelError::new(IN_MEMORY, p))?;
+        m.id = fnv1a64(&bytes);
+        Ok(m)
+    }
+
+    /// Loads and validates a model file.
+    pub fn load(path: impl AsRef<Path>) -> Result<Model, ModelError> {
+        let path = path.as_ref();
+        let file = path.display().to_string();
+        let bytes = std::fs::read(path).map_err(|e| ModelError::new(&file, ModelProblem::Io(e)))?;
+        Self::from_bytes(&bytes).map_err(|p| ModelError::new(&file, p))
+    }
+
+    /// Parses and validates the bytes of a model file.
+    pub fn from_bytes(bytes: &[u8]) -> Result<Model, ModelProblem> {
+        let st =
+            SafeTensors::deserialize(bytes).map_err(|e| ModelProblem::Format(format!("{e:?}")))?;
+        let (_, header) = SafeTensors::read_metadata(bytes)
+            .map_err(|e| ModelProblem::Format(format!("{e:?}")))?;
+        let json = header
+            .metadata()
+            .as_ref()
+            .and_then(|m| m.get(METADATA_KEY))
+            .ok_or(ModelProblem::MissingMetadata)?;
+        let meta = parse_meta(json)?;
+
+        let names: Vec<String> = st.names().into_iter().cloned().collect();
+        for name in &names {
+            let known =
+                [W_IH, W_HH, B_IH, B_HH].contains(&name.as_str()) || fc_index(name).is_some();
+            if !known {
+                let detail = if name.starts_with("lstm.") {
+                    "only one unidirectional LSTM layer without projection is supported (tensors lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0)"
+                } else {
+                    "expected only lstm.{weight,bias}_{ih,hh}_l0 and fc.<index>.{weight,bias}"
+                };
+                return Err(ModelProblem::UnexpectedTensor {
+                    name: name.clone(),
+                    detail: detail.into(),
+                });
+            }
+        }
+
+        let (w_ih, s_ih) = read_f32(&st, W_IH)?;
+        if s_ih.len() != 2 || s_ih[0] == 0 || s_ih[0] % 4 != 0 || s_ih[1] == 0 {
+            return Err(ModelProblem::Shape {
+                name: W_IH.into(),
+                expected: "[4H, I] with H, I > 0".into(),
+                found: s_ih,
+            });
+        }
+        let hidden = s_ih[0] / 4;
+        let input = s_ih[1];
+        if hidden > MAX_HIDDEN {
+            return Err(ModelProblem::Shape {
+                name: W_IH.into(),
+                expected: format!("[4H, I] with H <= {MAX_HIDDEN}"),
+                found: s_ih,
+            });
+        }
+        let w_hh = read_shaped(&st, W_HH, &[4 * hidden, hidden], "[4H, H]")?;
+        let b_ih = read_shaped(&st, B_IH, &[4 * hidden], "[4H]")?;
+        let b_hh = read_shaped(&st, B_HH, &[4 * hidden], "[4H]")?;
+
+        // FC layers in numeric index order
+        let mut idx: BTreeMap<u64, (bool, bool)> = BTreeMap::new();
+        for name in &names {
+            if let Some((j, is_weight)) = fc_index(name) {
+                let e = idx.entry(j).or_default();
+                if is_weight {
+                    e.0 = true;
+                } else {
+                    e.1 = true;
+                }
+            }
+        }
+        if idx.is_empty() {
+            return Err(ModelProblem::MissingTensor {
+                name: "fc.0.weight".into(),
+                hint: " (at least one fully connected layer fc.<index>.weight/bias is needed)"
+                    .into(),
+            });
+        }
+        let mut fc = Vec::with_capacity(idx.len());
+        let mut prev = hidden;
+        for (&j, &(has_w, has_b)) in &idx {
+            let wn = format!("fc.{j}.weight");
+            let bn = format!("fc.{j}.bias");
+            if !has_w || !has_b {
+                return Err(ModelProblem::MissingTensor {
+                    name: if has_w { bn } else { wn },
+                    hint: format!(" (layer fc.{j} needs both weight and bias)"),
+                });
+            }
+            let (weight, ws) = read_f32(&st, &wn)?;
+            if ws.len() != 2 || ws[1] != prev || ws[0] == 0 {
+                let what = if fc.is_empty() {
+                    "the LSTM hidden size".to_string()
+                } else {
+                    "the previous layer's outputs".to_string()
+                };
+                return Err(ModelProblem::Shape {
+                    name: wn,
+                    expected: format!("[out, {prev}] ({prev} = {what})"),
+                    found: ws,
+                });
+            }
+            let bias = read_shaped(&st, &bn, &[ws[0]], &format!("[{}] (rows of {wn})", ws[0]))?;
+            fc.push(Dense {
+                inputs: ws[1],
+                outputs: ws[0],
+                weight,
+                bias,
+            });
+            prev = ws[0];
+        }
+        let lstm = LstmWeights {
+            input,
+            hidden,
+            w_ih,
+            w_hh,
+            b_ih,
+            b_hh,
+        };
+        let mut m = Self::validate(meta, lstm, fc)?;
+        m.id = fnv1a64(bytes);
+        Ok(m)
+    }
+
+    fn validate(meta: ModelMeta, lstm: LstmWeights, fc: Vec<Dense>) -> Result<Model, ModelProblem> {
+        // weights: shapes (for in-memory models) and finiteness
+        let h = lstm.hidden;
+        let shape_err = |name: &str, expected: String, found: Vec<usize>| ModelProblem::Shape {
+            name: name.into(),
+            expected,
+            found,
+        };
+        if h == 0 || lstm.input == 0 || h > MAX_HIDDEN {
+            return Err(shape_err(
+                W_IH,
+                format!("[4H, I] with 0 < H <= {MAX_HIDDEN}, I > 0"),
+                vec![4 * h, lstm.input],
+            ));
+        }
+        for (name, v, want) in [
+            (W_IH, &lstm.w_ih, 4 * h * lstm.input),
+            (W_HH, &lstm.w_hh, 4 * h * h),
+            (B_IH, &lstm.b_ih, 4 * h),
+            (B_HH, &lstm.b_hh, 4 * h),
+        ] {
+            if v.len() != want {
+                return Err(shape_err(name, format!("{want} elements"), vec![v.len()]));
+            }
+            check_finite(name, v)?;
+        }
+        if fc.is_empty() {
+            return Err(ModelProblem::MissingTensor {
+                name: "fc.0.weight".into(),
+                hint: " (at least one fully connected layer is needed)".into(),
+            });
+        }
+        let mut prev = h;
+        for (j, d) in fc.iter().enumerate() {
+            let wn = format!("fc.{}.weight", 2 * j);
+            let bn = format!("fc.{}.bias", 2 * j);
+            if d.inputs != prev || d.outputs == 0 || d.weight.len() != d.inputs * d.outputs {
+                return Err(shape_err(
+                    &wn,
+                    format!("[out, {prev}]"),
+                    vec![d.outputs, d.inputs],
+                ));
+            }
+            if d.bias.len() != d.outputs {
+                return Err(shape_err(
+                    &bn,
+                    format!("[{}]", d.outputs),
+                    vec![d.bias.len()],
+                ));
+            }
+            check_finite(&wn, &d.weight)?;
+            check_finite(&bn, &d.bias)?;
+            prev = d.outputs;
+        }
+        let n_out = prev;
+
+        // metadata
+        if meta.format != FORMAT_VERSION {
+            return Err(meta_err(
+                "format",
+                format!(
+                    "version {} is not supported (this build reads {FORMAT_VERSION})",
+                    meta.format
+                ),
+            ));
+        }
+        if meta.n == 0 || meta.n > MAX_WINDOW {
+            return Err(meta_err(
+                "n",
+                format!("{} frames, expected 1..={MAX_WINDOW}", meta.n),
+            ));
+        }
+        if meta.s > MAX_WINDOW {
+            return Err(meta_err(
+                "s",
+                format!("{} frames, expected 0..={MAX_WINDOW}", meta.s),
+            ));
+        }
+        if !(meta.frame_rate_hz.is_finite() && meta.frame_rate_hz > 0.0) {
+            return Err(meta_err(
+                "frame_rate_hz",
+                format!("{}, expected > 0", meta.frame_rate_hz),
+            ));
+        }
+        if meta.inputs.len() != lstm.input {
+            return Err(meta_err(
+                "inputs",
+                format!(
+                    "{} channel names, but {W_IH} takes I = {} inputs",
+                    meta.inputs.len(),
+                    lstm.input
+                ),
+            ));
+        }
+        let sites = parse_sites(&meta.inputs)?;
+        if meta.input_norm.mean.len() != lstm.input {
+            return Err(meta_err(
+                "input_norm.mean",
+                format!(
+                    "{} values, expected {} (one per input)",
+                    meta.input_norm.mean.len(),
+                    lstm.input
+                ),
+            ));
+        }
+        if meta.input_norm.std.len() != lstm.input {
+            return Err(meta_err(
+                "input_norm.std",
+                format!(
+                    "{} values, expected {} (one per input)",
+                    meta.input_norm.std.len(),
+                    lstm.input
+                ),
+            ));
+        }
+        for (i, (&m, &s)) in meta
+            .input_norm
+            .mean
+            .iter()
+            .zip(&meta.input_norm.std)
+            .enumerate()
+        {
+            if !m.is_finite() {
+                return Err(meta_err(
+                    format!("input_norm.mean[{i}]"),
+                    format!("{m}, expected a finite number"),
+                ));
+            }
+            if !(s.is_finite() && s > 0.0) {
+                return Err(meta_err(
+                    format!("input_norm.std[{i}]"),
+                    format!("{s}, expected a finite number > 0"),
+                ));
+            }
+        }
+        if meta.outputs.len() != n_out {
+            return Err(meta_err(
+                "outputs",
+                format!(
+                    "{} cell names, but the last layer fc.{}.weight has {n_out} rows",
+                    meta.outputs.len(),
+                    2 * (fc.len() - 1)
+                ),
+            ));
+        }
+        let mut cells = Vec::with_capacity(n_out);
+        let mut mask = 0u32;
+        for (i, name) in meta.outputs.iter().enumerate() {
+            let (foot, slot) = parse_cell_name(name).ok_or_else(|| {
+                meta_err(
+                    format!("outputs[{i}]"),
+                    format!("{name:?}, expected <left|right>_<heel|mid|toe|aux>"),
+                )
+            })?;
+            let bit = 1 << (foot * MAX_CELLS + slot);
+            if mask & bit != 0 {
+                return Err(meta_err(
+                    format!("outputs[{i}]"),
+                    format!("{name:?} appears twice"),
+                ));
+            }
+            mask |= bit;
+            cells.push((foot, slot));
+        }
+        for foot in 0..FEET {
+            let foot_bits = ((1u32 << MAX_CELLS) - 1) << (foot * MAX_CELLS);
+            if mask & foot_bits != 0 && mask & (1 << (foot * MAX_CELLS + cell::TOE)) == 0 {
+                return Err(meta_err(
+                    "outputs",
+                    format!(
+                        "the {} foot has cells but no {}_toe: a foot's cells must include the toe",
+                        side::NAMES[foot],
+                        side::NAMES[foot]
+                    ),
+                ));
+            }
+        }
+        let unit_factor = match meta.force_unit.as_str() {
+            "N" => 1.0f32,
+            "kgf" => 9.80665,
+            "lbf" => 4.448_222,
+            other => {
+                return Err(meta_err(
+                    "force_unit",
+                    format!("{other:?}, expected \"N\", \"kgf\" or \"lbf\""),
+                ));
+            }
+        };
+        let (offset, gain) = meta.output_scale.offset_gain();
+        let (lo, lg) = meta.output_scale.len_pair();
+        let field = match meta.output_scale {
+            OutputScale::MeanStd { .. } => ("output_scale.mean", "output_scale.std"),
+            OutputScale::Scale { .. } => ("output_scale.scale", "output_scale.scale"),
+        };
+        if lo != n_out {
+            return Err(meta_err(
+                field.0,
+                format!("{lo} values, expected {n_out} (one per output)"),
+            ));
+        }
+        if lg != n_out {
+            return Err(meta_err(
+                field.1,
+                format!("{lg} values, expected {n_out} (one per output)"),
+            ));
+        }
+        for i in 0..n_out {
+            if !offset[i].is_finite() {
+                return Err(meta_err(
+                    format!("{}[{i}]", field.0),
+                    format!("{}, expected a finite number", offset[i]),
+                ));
+            }
+            if !(gain[i].is_finite() && gain[i] != 0.0) {
+                return Err(meta_err(
+                    format!("{}[{i}]", field.1),
+                    format!("{}, expected a finite non-zero number", gain[i]),
+                ));
+            }
+        }
+        if meta.fingerprint().is_none() {
+            return Err(meta_err(
+                "data_fingerprint",
+                format!(
+                    "{:?}, expected a u64 as up to 16 hex digits",
+                    meta.data_fingerprint
+                ),
+            ));
+        }
+        for (field, v) in [("training", &meta.training), ("metrics", &meta.metrics)] {
+            if !v.is_object() {
+                return Err(meta_err(field, "expected a JSON object"));
+            }
+        }
+        let out_offset = offset.iter().map(|o| o * unit_factor).collect();
+        let out_gain = gain.iter().map(|g| g * unit_factor).collect();
+        Ok(Model {
+            meta,
+            lstm,
+            fc,
+            cells,
+            sites,
+            out_offset,
+            out_gain,
+            id: 0,
+        })
+    }
+
+    /// The bytes of the model file.
+    pub fn to_bytes(&self) -> Result<Vec<u8>, ModelProblem> {
+        let json = serde_json::to_string(&self.meta)
+            .map_err(|e| ModelProblem::MetadataJson(e.to_string()))?;
+        let mut tensors: Vec<(String, Vec<u8>, Vec<usize>)> = vec![
+            (
+                W_IH.into(),
+                le_bytes(&self.lstm.w_ih),
+                vec![4 * self.lstm.hidden, self.lstm.input],
+            ),
+            (
+                W_HH.into(),
+                le_bytes(&self.lstm.w_hh),
+                vec![4 * self.lstm.hidden, self.lstm.hidden],
+            ),
+            (
+                B_IH.into(),
+                le_bytes(&self.lstm.b_ih),
+                vec![4 * self.lstm.hidden],
+            ),
+            (
+                B_HH.into(),
+                le_bytes(&self.lstm.b_hh),
+                vec![4 * self.lstm.hidden],
+            ),
+        ];
+        for (j, d) in self.fc.iter().enumerate() {
+            tensors.push((
+                format!("fc.{}.weight", 2 * j),
+                le_bytes(&d.weight),
+                vec![d.outputs, d.inputs],
+            ));
+            tensors.push((
+                format!("fc.{}.bias", 2 * j),
+                le_bytes(&d.bias),
+                vec![d.outputs],
+            ));
+        }
+        let views = tensors
+            .iter()
+            .map(|(name, data, shape)| {
+                TensorView::new(Dtype::F32, shape.clone(), data)
+                    .map(|v| (name.clone(), v))
+                    .map_err(|e| ModelProblem::Format(format!("{name}: {e:?}")))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let md: HashMap<String, String> = [(METADATA_KEY.to_string(), json)].into();
+        safetensors::serialize(views, &Some(md)).map_err(|e| ModelProblem::Format(format!("{e:?}")))
+    }
+
+    /// Writes the model file (atomically: a temporary file renamed over `path`). Returns the
+    /// model id of the written bytes.
+    pub fn save(&self, path: impl AsRef<Path>) -> Result<u64, ModelError> {
+        let path = path.as_ref();
+        let file = path.display().to_string();
+        let bytes = self.to_bytes().map_err(|p| ModelError::new(&file, p))?;
+        let mut tmp = path.as_os_str().to_owned();
+        tmp.push(".tmp");
+        let tmp = std::path::PathBuf::from(tmp);
+        let io = |e| ModelError::new(&file, ModelProblem::Io(e));
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(io)?;
+        }
+        std::fs::write(&tmp, &bytes).map_err(io)?;
+        std::fs::rename(&tmp, path).map_err(io)?;
+        Ok(fnv1a64(&bytes))
+    }
+
+    /// FNV-1a 64 of the file bytes (of the bytes [`Model::save`] writes for a model built with
+    /// [`Model::new`]).
+    pub fn model_id(&self) -> u64 {
+        self.id
+    }
+
+    pub fn meta(&self) -> &ModelMeta {
+        &self.meta
+    }
+    pub fn lstm(&self) -> &LstmWeights {
+        &self.lstm
+    }
+    pub fn fc(&self) -> &[Dense] {
+        &self.fc
+    }
+    /// Window n, frames.
+    pub fn window(&self) -> usize {
+        self.meta.n
+    }
+    /// Horizon s, frames.
+    pub fn horizon(&self) -> usize {
+        self.meta.s
+    }
+    /// Number of input channels I (6 per IMU site).
+    pub fn n_inputs(&self) -> usize {
+        self.lstm.input
+    }
+    /// Number of outputs (2k for k cells per foot).
+    pub fn n_outputs(&self) -> usize {
+        self.cells.len()
+    }
+    /// IMU site names in input order (input `6 * i + c` is channel `c` of site `i`).
+    pub fn sites(&self) -> &[String] {
+        &self.sites
+    }
+    /// (foot, slot) of each output, network order.
+    pub fn output_cells(&self) -> &[(usize, usize)] {
+        &self.cells
+    }
+    /// Bit `foot * MAX_CELLS + slot` per output cell (`Prediction::force_mask`).
+    pub fn force_mask(&self) -> u32 {
+        self.cells
+            .iter()
+            .fold(0, |m, &(f, s)| m | (1 << (f * MAX_CELLS + s)))
+    }
+    /// Output offset and gain in N: `force_N = offset + gain * z`.
+    pub fn output_affine(&self) -> (&[f32], &[f32]) {
+        (&self.out_offset, &self.out_gain)
+    }
+
+    /// Copies the input channels of one frame (`Frame::imu`, sites in model order) into `out`
+    /// (length [`Model::n_inputs`]). No allocation.
+    pub fn gather_input(&self, imu: &[[f32; IMU_CHANNELS]; MAX_IMUS], out: &mut [f32]) {
+        for (i, site) in imu.iter().take(self.sites.len()).enumerate() {
+            let dst = &mut out[i * IMU_CHANNELS..(i + 1) * IMU_CHANNELS];
+            dst.copy_from_slice(site);
+        }
+    }
+
+    /// Spreads the outputs (network order, N) into `force[foot][slot]`; other slots are zeroed.
+    /// No allocation.
+    pub fn scatter_output(&self, outputs: &[f32], force: &mut [[f32; MAX_CELLS]; FEET]) {
+        *force = [[0.0; MAX_CELLS]; FEET];
+        for (&(f, s), &v) in self.cells.iter().zip(outputs) {
+            force[f][s] = v;
+        }
+    }
+}
+
+impl fmt::Display for Model {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let layers: Vec<String> = self.fc.iter().map(|d| d.outputs.to_string()).collect();
+        write!(
+            f,
+            "LSTM({} -> {}) + FC({}), n = {}, s = {}, sites {:?}, outputs {:?}, id {:016x}",
+            self.lstm.input,
+            self.lstm.hidden,
+            layers.join(" -> "),
+            self.meta.n,
+            self.meta.s,
+            self.sites,
+            self.meta.outputs,
+            self.id
+        )
+    }
+}
+
+fn parse_meta(json: &str) -> Result<ModelMeta, ModelProblem> {
+    let v: serde_json::Value =
+        serde_json::from_str(json).map_err(|e| ModelProblem::MetadataJson(e.to_string()))?;
+    match v.get("format").and_then(|f| f.as_u64()) {
+        Some(f) if f == FORMAT_VERSION as u64 => {}
+        Some(f) => {
+            return Err(meta_err(
+                "format",
+                format!("version {f} is not supported (this build reads {FORMAT_VERSION})"),
+            ));
+        }
+        None => {
+            return Err(meta_err(
+                "format",
+                format!("missing, expected {FORMAT_VERSION}"),
+            ));
+        }
+    }
+    serde_json::from_value(v).map_err(|e| ModelProblem::MetadataJson(e.to_string()))
+}
+
+/// Input names must be whole IMU blocks `<site>_acc_x .. <site>_gyr_z` in order.
+fn parse_sites(inputs: &[String]) -> Result<Vec<String>, ModelProblem> {
+    if !inputs.len().is_multiple_of(IMU_CHANNELS) || inputs.is_empty() {
+        return Err(meta_err(
+            "inputs",
+            format!(
+                "{} names, expected a multiple of {IMU_CHANNELS} (whole IMU sites)",
+                inputs.len()
+            ),
+        ));
+    }
+    let n_sites = inputs.len() / IMU_CHANNELS;
+    if n_sites > MAX_IMUS {
+        return Err(meta_err(
+            "inputs",
+            format!("{n_sites} IMU sites, at most {MAX_IMUS} are supported"),
+        ));
+    }
+    let mut sites: Vec<String> = Vec::with_capacity(n_sites);
+    for i in 0..n_sites {
+        let first = &inputs[i * IMU_CHANNELS];
+        let site = first.strip_suffix("_acc_x").ok_or_else(|| {
+            meta_err(
+                format!("inputs[{}]", i * IMU_CHANNELS),
+                format!("{first:?}, expected <site>_acc_x"),
+            )
+        })?;
+        if site.is_empty() || sites.iter().any(|s| s == site) {
+            return Err(meta_err(
+                format!("inputs[{}]", i * IMU_CHANNELS),
+                format!("{first:?}: IMU site names must be non-empty and unique"),
+            ));
+        }
+        for (k, suffix) in IMU_SUFFIXES.iter().enumerate() {
+            let want = format!("{site}_{suffix}");
+            let got = &inputs[i * IMU_CHANNELS + k];
+            if *got != want {
+                return Err(meta_err(
+                    format!("inputs[{}]", i * IMU_CHANNELS + k),
+                    format!(
+                        "{got:?}, expected {want:?} (channels come as acc_x, acc_y, acc_z, gyr_x, gyr_y, gyr_z)"
+                    ),
+                ));
+            }
+        }
+        sites.push(site.to_string());
+    }
+    Ok(sites)
+}
+
+/// `fc.<j>.weight` → (j, true), `fc.<j>.bias` → (j, false).
+fn fc_index(name: &str) -> Option<(u64, bool)> {
+    let rest = name.strip_prefix("fc.")?;
+    let (j, kind) = rest.split_once('.')?;
+    if j.is_empty() || !j.bytes().all(|b| b.is_ascii_digit()) {
+        return None;
+    }
+    let j: u64 = j.parse().ok()?;
+    match kind {
+        "weight" => Some((j, true)),
+        "bias" => Some((j, false)),
+        _ => None,
+    }
+}
+
+fn read_f32(st: &SafeTensors<'_>, name: &str) -> Result<(Vec<f32>, Vec<usize>), ModelProblem> {
+    let t = st.tensor(name).map_err(|_| ModelProblem::MissingTensor {
+        name: name.into(),
+        hint: String::new(),
+    })?;
+    if t.dtype() != Dtype::F32 {
+        return Err(ModelProblem::Dtype {
+            name: name.into(),
+            found: format!("{:?}", t.dtype()),
+        });
+    }
+    let data: Vec<f32> = t
+        .data()
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect();
+    check_finite(name, &data)?;
+    Ok((data, t.shape().to_vec()))
+}
+
+fn read_shaped(
+    st: &SafeTensors<'_>,
+    name: &str,
+    shape: &[usize],
+    what: &str,
+) -> Result<Vec<f32>, ModelProblem> {
+    let (data, found) = read_f32(st, name)?;
+    if found != shape {
+        return Err(ModelProblem::Shape {
+            name: name.into(),
+            expected: format!("{shape:?} = {what}"),
+            found,
+        });
+    }
+    Ok(data)
+}
+
+fn check_finite(name: &str, v: &[f32]) -> Result<(), ModelProblem> {
+    match v.iter().position(|x| !x.is_finite()) {
+        Some(index) => Err(ModelProblem::NonFinite {
+            name: name.into(),
+            index,
+            value: v[index],
+        }),
+        None => Ok(()),
+    }
+}
+
+fn le_bytes(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+/// Helpers to build models in tests and benchmarks.
+pub mod testing {
+    use super::*;
+
+    /// A small deterministic pseudo-random generator (xorshift64*), so tests need no `rand`.
+    pub struct Lcg(pub u64);
+    impl Lcg {
+        /// Uniform in [-a, a).
+        pub fn uniform(&mut self, a: f32) -> f32 {
+            self.0 ^= self.0 >> 12;
+            self.0 ^= self.0 << 25;
+            self.0 ^= self.0 >> 27;
+            let r = self.0.wrapping_mul(0x2545_f491_4f6c_dd1d);
+            let u = (r >> 40) as f32 / (1u64 << 24) as f32; // [0, 1)
+            (2.0 * u - 1.0) * a
+        }
+        pub fn vec(&mut self, len: usize, a: f32) -> Vec<f32> {
+            (0..len).map(|_| self.uniform(a)).collect()
+        }
+    }
+
+    /// Metadata for `sites` IMU sites and the paper's 6 outputs (heel, mid, toe per foot).
+    pub fn meta(n: usize, s: usize, n_sites: usize) -> ModelMeta {
+        let sites: Vec<String> = ["shank_left", "shank_right", "thigh_left", "thigh_right"]
+            [..n_sites]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        let inputs = ModelMeta::input_names(&sites);
+        let mask = 0b0111 | (0b0111 << MAX_CELLS);
+        let outputs = ModelMeta::output_names(mask);
+        let ni = inputs.len();
+        let no = outputs.len();
+        ModelMeta {
+            format: FORMAT_VERSION,
+            n,
+            s,
+            frame_rate_hz: 100.0,
+            inputs,
+            outputs,
+            input_norm: InputNorm {
+                mean: (0..ni).map(|i| 0.1 * i as f32).collect(),
+                std: (0..ni).map(|i| 1.0 + 0.05 * i as f32).collect(),
+            },
+            output_scale: OutputScale::MeanStd {
+                mean: vec![200.0; no],
+                std: vec![150.0; no],
+            },
+            force_unit: "N".into(),
+            data_fingerprint: fingerprint_hex(0x1234_5678_9abc_def0),
+            training: empty_object(),
+            metrics: empty_object(),
+        }
+    }
+
+    /// A random model: LSTM(6 * n_sites → hidden) + FC(hidden → fc[0] → … → 6).
+    pub fn random_model(
+        n: usize,
+        s: usize,
+        n_sites: usize,
+        hidden: usize,
+        fc: &[usize],
+        seed: u64,
+    ) -> Model {
+        let meta = meta(n, s, n_sites);
+        let mut rng = Lcg(seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1);
+        let i = meta.inputs.len();
+        let a = 1.0 / (hidden as f32).sqrt();
+        let lstm = LstmWeights {
+            input: i,
+            hidden,
+            w_ih: rng.vec(4 * hidden * i, a),
+            w_hh: rng.vec(4 * hidden * hidden, a),
+            b_ih: rng.vec(4 * hidden, a),
+            b_hh: rng.vec(4 * hidden, a),
+        };
+        let mut dims = vec![hidden];
+        dims.extend_from_slice(fc);
+        dims.push(meta.outputs.len());
+        let layers = dims
+            .windows(2)
+            .map(|w| {
+                let a = 1.0 / (w[0] as f32).sqrt();
+                Dense {
+                    inputs: w[0],
+                    outputs: w[1],
+                    weight: rng.vec(w[0] * w[1], a),
+                    bias: rng.vec(w[1], a),
+                }
+            })
+            .collect();
+        Model::new(meta, lstm, layers).expect("random model is valid")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::testing::*;
+    use super::*;
+
+    fn tmp(name: &str) -> std::path::PathBuf {
+        let d = std::env::temp_dir().join(format!("exo-model-{}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        d.join(name)
+    }
+
+    /// Rewrites a model file with `edit` applied to its tensors and metadata JSON.
+    fn rewrite(
+        m: &Model,
+        edit: impl FnOnce(&mut Vec<(String, Dtype, Vec<usize>, Vec<u8>)>, &mut serde_json::Value),
+    ) -> Vec<u8> {
+        let bytes = m.to_bytes().unwrap();
+        let st = SafeTensors::deserialize(&bytes).unwrap();
+        let mut ts: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = st
+            .tensors()
+            .into_iter()
+            .map(|(n, v)| (n, v.dtype(), v.shape().to_vec(), v.data().to_vec()))
+            .collect();
+        let mut meta = serde_json::to_value(m.meta()).unwrap();
+        edit(&mut ts, &mut meta);
+        let views: Vec<(String, TensorView<'_>)> = ts
+            .iter()
+            .map(|(n, d, s, b)| (n.clone(), TensorView::new(*d, s.clone(), b).unwrap()))
+            .collect();
+        let md: HashMap<String, String> = [(METADATA_KEY.to_string(), meta.to_string())].into();
+        safetensors::serialize(views, &Some(md)).unwrap()
+    }
+
+    fn load_err(bytes: &[u8], name: &str) -> String {
+        let p = tmp(name);
+        std::fs::write(&p, bytes).unwrap();
+        let e = ModelFile::load(&p).unwrap_err().to_string();
+        assert!(
+            e.contains(&p.display().to_string()),
+            "error names the file: {e}"
+        );
+        e
+    }
+
+    #[test]
+    fn save_load_roundtrip_and_id() {
+        let m = random_model(20, 20, 2, 32, &[16], 7);
+        let p = tmp("roundtrip.safetensors");
+        let id = m.save(&p).unwrap();
+        assert_eq!(id, m.model_id());
+        let back = ModelFile::load(&p).unwrap();
+        assert_eq!(back.model_id(), m.model_id());
+        assert_eq!(back.model_id(), fnv1a64(&std::fs::read(&p).unwrap()));
+        assert_eq!(back.lstm(), m.lstm());
+        assert_eq!(back.fc(), m.fc());
+        assert_eq!(back.meta(), m.meta());
+        assert_eq!(back.sites(), ["shank_left", "shank_right"]);
+        assert_eq!(back.n_outputs(), 6);
+        assert_eq!(back.force_mask(), 0b0111_0111);
+        let other = random_model(20, 20, 2, 32, &[16], 8);
+        assert_ne!(other.model_id(), m.model_id());
+    }
+
+    #[test]
+    fn fc_layers_ordered_numerically_with_any_indices() {
+        let m = random_model(5, 3, 1, 8, &[7, 5], 1);
+        // rename fc.0, fc.2, fc.4 to fc.3, fc.10, fc.21 (numeric order != string order)
+        let bytes = rewrite(&m, |ts, _| {
+            for t in ts.iter_mut() {
+                t.0 =
+                    t.0.replace("fc.0.", "fc.3.")
+                        .replace("fc.2.", "fc.10.")
+                        .replace("fc.4.", "fc.21.");
+            }
+        });
+        let back = Model::from_bytes(&bytes).unwrap();
+        assert_eq!(back.fc(), m.fc());
+    }
+
+    #[test]
+    fn missing_file_and_corrupt_file() {
+        let p = tmp("does-not-exist.safetensors");
+        let e = ModelFile::load(&p).unwrap_err().to_string();
+        assert!(
+            e.contains("does-not-exist.safetensors") && e.contains("cannot read"),
+            "{e}"
+        );
+
+        let m = random_model(4, 2, 1, 4, &[3], 2);
+        let bytes = m.to_bytes().unwrap();
+        let e = load_err(&bytes[..bytes.len() - 3], "truncated.safetensors");
+        assert!(e.contains("truncated or corrupt"), "{e}");
+        let e = load_err(b"hello", "tiny.safetensors");
+        assert!(e.contains("truncated or corrupt"), "{e}");
+    }
+
+    #[test]
+    fn missing_tensor_wrong_shape_dtype_nonfinite() {
+        let m = random_model(4, 2, 1, 4, &[3], 3);
+        let e = load_err(
+            &rewrite(&m, |ts, _| ts.retain(|t| t.0 != "lstm.bias_hh_l0")),
+            "missing.st",
+        );
+        assert!(e.contains("\"lstm.bias_hh_l0\" is missing"), "{e}");
+
+        let e = load_err(
+            &rewrite(&m, |ts, _| ts.retain(|t| t.0 != "fc.2.bias")),
+            "missing-fc.st",
+        );
+        assert!(e.contains("\"fc.2.bias\" is missing"), "{e}");
+
+        let e = load_err(
+            &rewrite(&m, |ts, _| {
+                let t = ts.iter_mut().find(|t| t.0 == "lstm.weight_hh_l0").unwrap();
+                t.2 = vec![4, 16];
+            }),
+            "shape.st",
+        );
+        assert!(
+            e.contains("lstm.weight_hh_l0") && e.contains("[4, 16]") && e.contains("[16, 4]"),
+            "{e}"
+        );
+
+        let e = load_err(
+            &rewrite(&m, |ts, _| {
+                let t = ts.iter_mut().find(|t| t.0 == "fc.0.weight").unwrap();
+                t.1 = Dtype::I32;
+            }),
+            "dtype.st",
+        );
+        assert!(
+            e.contains("fc.0.weight") && e.contains("I32") && e.contains("F32"),
+            "{e}"
+        );
+
+        let e = load_err(
+            &rewrite(&m, |ts, _| {
+                let t = ts.iter_mut().find(|t| t.0 == "fc.2.weight").unwrap();
+                t.3[8..12].copy_from_slice(&f32::NAN.to_le_bytes());
+            }),
+            "nan.st",
+        );
+        assert!(
+            e.contains("fc.2.weight") && e.contains("element 2") && e.contains("NaN"),
+            "{e}"
+        );
+
+        let e = load_err(
+            &rewrite(&m, |ts, _| {
+                let t = ts
+                    .iter()
+                    .find(|t| t.0 == "lstm.bias_ih_l0")
+                    .unwrap()
+                    .clone();
+                ts.push(("lstm.bias_ih_l1".into(), t.1, t.2, t.3));
+            }),
+            "layer2.st",
+        );
+        assert!(e.contains("unexpected tensor \"lstm.bias_ih_l1\""), "{e}");
+    }
+
+    #[test]
+    fn inconsistent_metadata_is_refused() {
+        let m = random_model(4, 2, 1, 4, &[3], 4);
+        type Edit = Box<dyn Fn(&mut serde_json::Value)>;
+        let cases: Vec<(&str, Edit, &str)> = vec![
+            ("n0", Box::new(|j| j["n"] = 0.into()), "\"n\""),
+            (
+                "inputs",
+                Box::new(|j| j["inputs"].as_array_mut().unwrap().truncate(5)),
+                "\"inputs\"",
+            ),
+            (
+                "inputorder",
+                Box::new(|j| j["inputs"][1] = "shank_left_acc_z".into()),
+                "inputs[1]",
+            ),
+            (
+                "outputs",
+                Box::new(|j| {
+                    j["outputs"]
+                        .as_array_mut()
+                        .unwrap()
+                        .pop()
+                        .map(|_| ())
+                        .unwrap()
+                }),
+                "last layer",
+            ),
+            (
+                "notoe",
+                Box::new(|j| j["outputs"][2] = "left_aux".into()),
+                "left_toe",
+            ),
+            (
+                "badcell",
+                Box::new(|j| j["outputs"][0] = "left_ankle".into()),
+                "outputs[0]",
+            ),
+            (
+                "std0",
+                Box::new(|j| j["input_norm"]["std"][3] = 0.0.into()),
+                "input_norm.std[3]",
+            ),
+            (
+                "scale",
+                Box::new(|j| j["output_scale"]["std"].as_array_mut().unwrap().truncate(2)),
+                "output_scale.std",
+            ),
+            (
+                "fp",
+                Box::new(|j| j["data_fingerprint"] = "xyz".into()),
+                "data_fingerprint",
+            ),
+            (
+                "unit",
+                Box::new(|j| j["force_unit"] = "psi".into()),
+                "force_unit",
+            ),
+            (
+                "version",
+                Box::new(|j| j["format"] = 99.into()),
+                "version 99",
+            ),
+            ("unknown", Box::new(|j| j["nn"] = 3.into()), "unknown field"),
+        ];
+        for (name, edit, want) in cases {
+            let e = load_err(&rewrite(&m, |_, j| edit(j)), name);
+            assert!(e.contains(want), "{name}: {e}");
+        }
+        // no metadata at all
+        let bytes = m.to_bytes().unwrap();
+        let st = SafeTensors::deserialize(&bytes).unwrap();
+        let raw = safetensors::serialize(st.tensors(), &None).unwrap();
+        let e = load_err(&raw, "nometa.st");
+        assert!(e.contains("exo.model"), "{e}");
+    }
+
+    #[test]
+    fn output_scale_forms_and_units() {
+        let m = random_model(4, 2, 1, 4, &[3], 5);
+        let bytes = rewrite(&m, |_, j| {
+            j["output_scale"] = serde_json::json!({ "scale": [2.0, 2.0, 2.0, 2.0, 2.0, 2.0] });
+            j["force_unit"] = "kgf".into();
+        });
+        let back = Model::from_bytes(&bytes).unwrap();
+        let (off, gain) = back.output_affine();
+        assert_eq!(off, [0.0; 6]);
+        assert!((gain[0] - 2.0 * 9.80665).abs() < 1e-5);
+    }
+
+    #[test]
+    fn gather_and_scatter() {
+        let m = random_model(4, 2, 2, 4, &[3], 6);
+        let mut imu = [[0f32; IMU_CHANNELS]; MAX_IMUS];
+        imu[1][5] = 3.0;
+        imu[2][0] = 9.0; // site beyond the model's: ignored
+        let mut x = [0f32; 12];
+        m.gather_input(&imu, &mut x);
+        assert_eq!(x[11], 3.0);
+        let mut force = [[7f32; MAX_CELLS]; FEET];
+        m.scatter_output(&[1., 2., 3., 4., 5., 6.], &mut force);
+        assert_eq!(force, [[1., 2., 3., 0.], [4., 5., 6., 0.]]);
+    }
+}

@@ -1,1 +1,241 @@
-fn main() {}
+//! `exo-train`: trains the plantar-force network on a dataset directory and writes the model
+//! file(s) `exo-predict` loads. See `exo-train --help`.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Context;
+use clap::{Parser, ValueEnum};
+use exo_predict::gait::GaitConfig;
+use exo_train::data::{Data, Split};
+use exo_train::train::TrainConfig;
+use exo_train::{Outcome, subject_out, train_and_save};
+
+#[derive(Debug, Clone, Copy, PartialEq, ValueEnum)]
+enum SplitKind {
+    /// One model per subject: 8 trials train, 2 test (last patterned + first random).
+    Paper,
+    /// One model on all subjects, each split as in the paper.
+    Pooled,
+    /// One model tested on --test-subjects, trained on all others.
+    Loso,
+}
+
+/// Trains the paper's LSTM + FC plantar-force network (candle, CPU) and writes a model file
+/// with PyTorch tensor names and the exo metadata (normalisation, data fingerprint, test
+/// metrics).
+#[derive(Debug, Parser)]
+#[command(version)]
+struct Args {
+    /// Dataset directory (<subject>/<trial>.csv at 100 Hz, optional dataset.toml).
+    #[arg(long)]
+    data: PathBuf,
+    /// Output model file. With --split paper and several subjects, `{subject}` in the path is
+    /// replaced by the subject id, or `.<subject>` is inserted before the extension.
+    #[arg(long)]
+    out: PathBuf,
+    /// Input window, frames (0.2 s at 100 Hz).
+    #[arg(long, default_value_t = 20)]
+    n: usize,
+    /// Prediction horizon, frames.
+    #[arg(long, default_value_t = 20)]
+    s: usize,
+    /// LSTM hidden size.
+    #[arg(long, default_value_t = 32)]
+    hidden: usize,
+    /// Hidden FC layer widths, comma separated (the paper: 16).
+    #[arg(long, value_delimiter = ',', default_value = "16")]
+    fc: Vec<usize>,
+    #[arg(long, default_value_t = 40)]
+    epochs: usize,
+    #[arg(long, default_value_t = 128)]
+    batch: usize,
+    #[arg(long, default_value_t = 3e-3)]
+    lr: f64,
+    /// AdamW weight decay.
+    #[arg(long, default_value_t = 0.01)]
+    weight_decay: f64,
+    /// Seed of the initialisation, the validation choice and the shuffling.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Frames between window starts (0.05 s in the paper).
+    #[arg(long, default_value_t = 5)]
+    stride: usize,
+    /// Epochs without a better validation loss before stopping.
+    #[arg(long, default_value_t = 5)]
+    patience: usize,
+    /// Share of training windows (whole trials) held out for validation.
+    #[arg(long, default_value_t = 0.1)]
+    val_fraction: f64,
+    #[arg(long, value_enum, default_value_t = SplitKind::Pooled)]
+    split: SplitKind,
+    /// Test subjects of --split loso, comma separated.
+    #[arg(long, value_delimiter = ',')]
+    test_subjects: Vec<String>,
+    /// Subjects to train with --split paper (default: all), comma separated.
+    #[arg(long, value_delimiter = ',')]
+    subject: Vec<String>,
+    /// Gait settings (TOML, the fields of exo-predict's [gait] table) for the timing metrics.
+    #[arg(long)]
+    gait: Option<PathBuf>,
+    /// Matmul threads. 1 keeps runs bit-for-bit reproducible and is as fast for this size.
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
+    /// Also write the test metrics of every model as JSON to this file.
+    #[arg(long)]
+    metrics_json: Option<PathBuf>,
+}
+
+fn main() -> anyhow::Result<()> {
+    let args = Args::parse();
+    anyhow::ensure!(args.threads >= 1, "--threads must be at least 1");
+    anyhow::ensure!(
+        args.split != SplitKind::Loso || !args.test_subjects.is_empty(),
+        "--split loso needs --test-subjects (e.g. --test-subjects s08,s09)"
+    );
+    anyhow::ensure!(
+        args.split == SplitKind::Loso || args.test_subjects.is_empty(),
+        "--test-subjects is for --split loso"
+    );
+    anyhow::ensure!(
+        args.split == SplitKind::Paper || args.subject.is_empty(),
+        "--subject is for --split paper"
+    );
+    // SAFETY: nothing else runs yet; candle reads this variable for its matmul thread count.
+    unsafe { std::env::set_var("RAYON_NUM_THREADS", args.threads.to_string()) };
+    exo_shared::logging::init();
+
+    let gait = match &args.gait {
+        None => GaitConfig::default(),
+        Some(p) => {
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            toml_gait(&text).with_context(|| format!("{}: invalid gait settings", p.display()))?
+        }
+    };
+    let t0 = Instant::now();
+    let ds = exo_shared::dataset::read_dataset(&args.data)
+        .with_context(|| format!("reading the dataset {}", args.data.display()))?;
+    let data = Data::from_dataset(&ds)?;
+    tracing::info!(
+        "dataset {}: {} subjects, {} trials, {} frames, inputs {:?}, outputs {:?} ({}), read in {:.1} s",
+        args.data.display(),
+        data.subjects.len(),
+        data.trials.len(),
+        data.trials.iter().map(|t| t.len).sum::<usize>(),
+        data.sites,
+        data.outputs,
+        data.force_unit,
+        t0.elapsed().as_secs_f64()
+    );
+    let cfg = TrainConfig {
+        n: args.n,
+        s: args.s,
+        hidden: args.hidden,
+        fc: args.fc.clone(),
+        epochs: args.epochs,
+        batch: args.batch,
+        lr: args.lr,
+        weight_decay: args.weight_decay,
+        seed: args.seed,
+        stride: args.stride,
+        patience: args.patience,
+        val_fraction: args.val_fraction,
+    };
+    let jobs: Vec<(Split, PathBuf)> = match args.split {
+        SplitKind::Pooled => vec![(Split::Pooled, args.out.clone())],
+        SplitKind::Loso => vec![(Split::Loso(args.test_subjects.clone()), args.out.clone())],
+        SplitKind::Paper => {
+            let subjects = if args.subject.is_empty() {
+                data.subjects.clone()
+            } else {
+                args.subject.clone()
+            };
+            let several = subjects.len() > 1;
+            subjects
+                .iter()
+                .map(|s| (Split::Paper(s.clone()), subject_out(&args.out, s, several)))
+                .collect()
+        }
+    };
+    let mut outcomes: Vec<Outcome> = Vec::new();
+    for (split, out) in &jobs {
+        let epochs = cfg.epochs;
+        let o = train_and_save(&data, split, &cfg, &gait, out, |e, best| {
+            eprintln!(
+                "[{split}] epoch {:>3}/{epochs}  train mse {:.4}  val mse {:.4}{}  ({:.1} s)",
+                e.epoch,
+                e.train_mse,
+                e.val_mse,
+                if best { " *" } else { "" },
+                e.secs
+            );
+        })
+        .with_context(|| format!("training split {split}"))?;
+        for n in &o.notes {
+            tracing::warn!("{n}");
+        }
+        let m = &o.metrics;
+        tracing::info!(
+            "[{split}] wrote {} (id {:016x}): best epoch {}/{} in {:.0} s; test MAE {:.1} N, RMSE {:.1} N over {} frames; swing onset |dt| {:.0} ms walking ({} matched, {} missed, {} spurious), {:.0} ms at start ({} matched, {} missed)",
+            o.out.display(),
+            o.model_id,
+            o.best_epoch,
+            o.epochs_run,
+            o.train_secs,
+            m.mae_n,
+            m.rmse_n,
+            m.frames,
+            m.swing_onset_walking.mean_abs_ms,
+            m.swing_onset_walking.matched,
+            m.swing_onset_walking.missed,
+            m.swing_onset_walking.spurious,
+            m.swing_onset_start.mean_abs_ms,
+            m.swing_onset_start.matched,
+            m.swing_onset_start.missed,
+        );
+        let cells: Vec<String> = m
+            .mae_per_cell_n
+            .iter()
+            .map(|(k, v)| format!("{k} {v:.1}"))
+            .collect();
+        tracing::info!("[{split}] MAE per cell (N): {}", cells.join(", "));
+        outcomes.push(o);
+    }
+    if outcomes.len() > 1 {
+        let mean = outcomes.iter().map(|o| o.metrics.mae_n).sum::<f64>() / outcomes.len() as f64;
+        tracing::info!("mean test MAE over {} models: {mean:.1} N", outcomes.len());
+    }
+    if let Some(p) = &args.metrics_json {
+        let all: Vec<serde_json::Value> = outcomes
+            .iter()
+            .map(|o| {
+                serde_json::json!({
+                    "split": o.split.to_string(),
+                    "model": o.out.display().to_string(),
+                    "model_id": format!("{:016x}", o.model_id),
+                    "train_secs": o.train_secs,
+                    "epochs_run": o.epochs_run,
+                    "best_epoch": o.best_epoch,
+                    "train_windows": o.train_windows,
+                    "val_windows": o.val_windows,
+                    "metrics": o.metrics.to_json(),
+                })
+            })
+            .collect();
+        std::fs::write(p, serde_json::to_string_pretty(&all)?)
+            .with_context(|| format!("writing {}", p.display()))?;
+    }
+    tracing::info!("done in {:.0} s", t0.elapsed().as_secs_f64());
+    Ok(())
+}
+
+/// Gait settings from TOML: either the fields at the top level or under a `[gait]` table.
+fn toml_gait(text: &str) -> anyhow::Result<GaitConfig> {
+    let v: toml::Value = toml::from_str(text)?;
+    let table = match v.get("gait") {
+        Some(g) => g.clone(),
+        None => v,
+    };
+    Ok(table.try_into()?)
+}

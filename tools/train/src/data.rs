@@ -1,0 +1,560 @@
+//! From a dataset directory to training windows: channel layout, splits, normalisation and the
+//! training-data fingerprint.
+//!
+//! A window ends at frame `e` (its last input frame) and covers `e - n + 1 ..= e`; its target is
+//! the measured force at `e + s`. Window ends start at `n - 1` and advance by `stride`.
+
+use std::collections::BTreeSet;
+use std::fmt;
+
+use exo_predict::model::{Fnv1a, ModelMeta};
+use exo_shared::dataset::Dataset;
+use exo_shared::payload::{FEET, IMU_CHANNELS, MAX_CELLS};
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+
+/// A dataset that cannot be used for training.
+#[derive(Debug, thiserror::Error)]
+pub enum DataError {
+    #[error("{subject}/{trial}: {detail}")]
+    Trial {
+        subject: String,
+        trial: String,
+        detail: String,
+    },
+    #[error("{0}")]
+    Split(String),
+}
+
+/// One trial, flattened: `x[t * inputs + i]` raw inputs, `y[t * outputs + k]` measured force.
+#[derive(Debug, Clone)]
+pub struct TrialData {
+    pub subject: String,
+    pub trial: String,
+    /// Listed in the subject's `random_trials`.
+    pub random: bool,
+    pub len: usize,
+    pub x: Vec<f32>,
+    pub y: Vec<f32>,
+}
+
+impl TrialData {
+    pub fn label(&self) -> String {
+        format!("{}/{}", self.subject, self.trial)
+    }
+}
+
+/// All trials of a dataset with a common channel layout.
+#[derive(Debug, Clone)]
+pub struct Data {
+    pub sites: Vec<String>,
+    pub force_mask: u32,
+    pub inputs: Vec<String>,
+    pub outputs: Vec<String>,
+    pub force_unit: String,
+    pub trials: Vec<TrialData>,
+    /// Subject ids in order.
+    pub subjects: Vec<String>,
+}
+
+impl Data {
+    pub fn from_dataset(ds: &Dataset) -> Result<Data, DataError> {
+        let first = ds
+            .subjects
+            .iter()
+            .flat_map(|s| s.trials.iter().map(move |t| (s, t)))
+            .next()
+            .ok_or_else(|| DataError::Split(format!("{}: no trials", ds.root.display())))?;
+        let sites = first.1.sites.clone();
+        let force_mask = first.1.force_mask;
+        if force_mask == 0 {
+            return Err(DataError::Trial {
+                subject: first.0.id.clone(),
+                trial: first.1.name.clone(),
+                detail: "no force columns: training needs measured plantar force".into(),
+            });
+        }
+        let cells: Vec<(usize, usize)> = (0..FEET)
+            .flat_map(|f| (0..MAX_CELLS).map(move |s| (f, s)))
+            .filter(|(f, s)| force_mask & (1 << (f * MAX_CELLS + s)) != 0)
+            .collect();
+        let n_in = sites.len() * IMU_CHANNELS;
+        let mut trials = Vec::new();
+        for subj in &ds.subjects {
+            for t in &subj.trials {
+                if t.force_mask != force_mask {
+                    return Err(DataError::Trial {
+                        subject: subj.id.clone(),
+                        trial: t.name.clone(),
+                        detail: format!(
+                            "force columns {:?} differ from {:?} in {}/{}: every trial must have the same cells",
+                            ModelMeta::output_names(t.force_mask),
+                            ModelMeta::output_names(force_mask),
+                            first.0.id,
+                            first.1.name
+                        ),
+                    });
+                }
+                let mut x = Vec::with_capacity(t.len() * n_in);
+                let mut y = Vec::with_capacity(t.len() * cells.len());
+                for r in 0..t.len() {
+                    for site in &t.imu[r][..sites.len()] {
+                        x.extend_from_slice(site);
+                    }
+                    for &(f, s) in &cells {
+                        y.push(t.force[r][f][s]);
+                    }
+                }
+                trials.push(TrialData {
+                    subject: subj.id.clone(),
+                    trial: t.name.clone(),
+                    random: subj.meta.random_trials.contains(&t.name),
+                    len: t.len(),
+                    x,
+                    y,
+                });
+            }
+        }
+        Ok(Data {
+            inputs: ModelMeta::input_names(&sites),
+            outputs: ModelMeta::output_names(force_mask),
+            sites,
+            force_mask,
+            force_unit: ds.meta.force_unit.clone(),
+            subjects: ds.subjects.iter().map(|s| s.id.clone()).collect(),
+            trials,
+        })
+    }
+
+    pub fn n_inputs(&self) -> usize {
+        self.inputs.len()
+    }
+    pub fn n_outputs(&self) -> usize {
+        self.outputs.len()
+    }
+}
+
+/// How trials are divided into training and test.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Split {
+    /// One subject: 8 trials train, 2 test (the last patterned and the first random trial).
+    Paper(String),
+    /// All subjects, each split as in the paper, pooled.
+    Pooled,
+    /// Leave subjects out: these subjects' trials are the test set, all others train.
+    Loso(Vec<String>),
+}
+
+impl fmt::Display for Split {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Split::Paper(s) => write!(f, "paper ({s})"),
+            Split::Pooled => write!(f, "pooled"),
+            Split::Loso(s) => write!(f, "loso (test: {})", s.join(",")),
+        }
+    }
+}
+
+/// Indices into [`Data::trials`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Parts {
+    pub train: Vec<usize>,
+    pub val: Vec<usize>,
+    pub test: Vec<usize>,
+    /// When the training part is a single trial, validation is its last 10 % of windows.
+    pub val_tail_of_train: bool,
+}
+
+/// Training trials, test trials and notes for the user.
+type SubjectSplit = (Vec<usize>, Vec<usize>, Vec<String>);
+
+/// The paper's per-subject test trials: the last patterned and the first random one. Without
+/// random trials, the last two trials.
+fn paper_test(data: &Data, subject: &str) -> Result<SubjectSplit, DataError> {
+    let idx: Vec<usize> = (0..data.trials.len())
+        .filter(|&i| data.trials[i].subject == subject)
+        .collect();
+    if idx.is_empty() {
+        return Err(DataError::Split(format!(
+            "subject {subject:?} not in the dataset (subjects: {})",
+            data.subjects.join(", ")
+        )));
+    }
+    if idx.len() < 3 {
+        return Err(DataError::Split(format!(
+            "subject {subject:?} has {} trials; the paper split needs at least 3 (2 for the test)",
+            idx.len()
+        )));
+    }
+    let mut notes = Vec::new();
+    let patterned: Vec<usize> = idx
+        .iter()
+        .copied()
+        .filter(|&i| !data.trials[i].random)
+        .collect();
+    let random: Vec<usize> = idx
+        .iter()
+        .copied()
+        .filter(|&i| data.trials[i].random)
+        .collect();
+    let test = match (patterned.last(), random.first()) {
+        (Some(&p), Some(&r)) => vec![p, r],
+        _ => {
+            notes.push(format!(
+                "subject {subject}: no {} trials listed in dataset.toml, testing on the last two trials",
+                if random.is_empty() { "random" } else { "patterned" }
+            ));
+            idx[idx.len() - 2..].to_vec()
+        }
+    };
+    let train = idx.iter().copied().filter(|i| !test.contains(i)).collect();
+    Ok((train, test, notes))
+}
+
+/// Splits trials into train / validation / test. Validation takes whole training trials (chosen
+/// with `seed`) until they hold at least `val_fraction` of the training windows.
+pub fn split(
+    data: &Data,
+    split: &Split,
+    windows_of: impl Fn(usize) -> usize,
+    val_fraction: f64,
+    seed: u64,
+) -> Result<(Parts, Vec<String>), DataError> {
+    let mut notes = Vec::new();
+    let (train, test) = match split {
+        Split::Paper(s) => {
+            let (tr, te, n) = paper_test(data, s)?;
+            notes.extend(n);
+            (tr, te)
+        }
+        Split::Pooled => {
+            let mut tr = Vec::new();
+            let mut te = Vec::new();
+            for s in &data.subjects {
+                let (a, b, n) = paper_test(data, s)?;
+                tr.extend(a);
+                te.extend(b);
+                notes.extend(n);
+            }
+            (tr, te)
+        }
+        Split::Loso(test_subjects) => {
+            let known: BTreeSet<&String> = data.subjects.iter().collect();
+            for s in test_subjects {
+                if !known.contains(s) {
+                    return Err(DataError::Split(format!(
+                        "--test-subjects: {s:?} is not in the dataset (subjects: {})",
+                        data.subjects.join(", ")
+                    )));
+                }
+            }
+            let (te, tr): (Vec<usize>, Vec<usize>) = (0..data.trials.len())
+                .partition(|&i| test_subjects.contains(&data.trials[i].subject));
+            (tr, te)
+        }
+    };
+    let total: usize = train.iter().map(|&i| windows_of(i)).sum();
+    if total == 0 {
+        return Err(DataError::Split(format!(
+            "split {split}: the training trials hold no window (trials shorter than n + s?)"
+        )));
+    }
+    if test.iter().map(|&i| windows_of(i)).sum::<usize>() == 0 {
+        return Err(DataError::Split(format!(
+            "split {split}: the test trials hold no window"
+        )));
+    }
+    let mut parts = Parts {
+        train: Vec::new(),
+        val: Vec::new(),
+        test,
+        val_tail_of_train: false,
+    };
+    if train.len() == 1 {
+        parts.train = train;
+        parts.val_tail_of_train = true;
+        notes.push("a single training trial: validating on its last windows".into());
+        return Ok((parts, notes));
+    }
+    let mut order = train.clone();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x005e_ed0f_7a11);
+    order.shuffle(&mut rng);
+    let want = (total as f64 * val_fraction).ceil() as usize;
+    let mut got = 0;
+    for &i in &order {
+        if got >= want || parts.val.len() + 1 == train.len() {
+            break;
+        }
+        parts.val.push(i);
+        got += windows_of(i);
+    }
+    parts.train = train
+        .into_iter()
+        .filter(|i| !parts.val.contains(i))
+        .collect();
+    parts.val.sort_unstable();
+    Ok((parts, notes))
+}
+
+/// Per-channel mean and standard deviation over the frames of some trials. A channel whose
+/// spread is tiny gets std 1 (it is constant: normalising it would only amplify noise).
+pub fn mean_std(trials: &[&[f32]], width: usize) -> (Vec<f32>, Vec<f32>) {
+    let mut sum = vec![0f64; width];
+    let mut sq = vec![0f64; width];
+    let mut count = 0usize;
+    for t in trials {
+        for row in t.chunks_exact(width) {
+            for (k, &v) in row.iter().enumerate() {
+                sum[k] += v as f64;
+                sq[k] += v as f64 * v as f64;
+            }
+            count += 1;
+        }
+    }
+    let c = count.max(1) as f64;
+    let mean: Vec<f64> = sum.iter().map(|s| s / c).collect();
+    let std = sq
+        .iter()
+        .zip(&mean)
+        .map(|(q, m)| {
+            let var = (q / c - m * m).max(0.0);
+            let s = var.sqrt();
+            if s < 1e-6 { 1.0 } else { s as f32 }
+        })
+        .collect();
+    (mean.iter().map(|&m| m as f32).collect(), std)
+}
+
+/// FNV-1a over the given trials' identities and values (what the model was fitted on).
+pub fn fingerprint(data: &Data, trials: &[usize]) -> u64 {
+    let mut h = Fnv1a::new();
+    for name in data.inputs.iter().chain(&data.outputs) {
+        h.write(name.as_bytes());
+        h.write(&[0]);
+    }
+    for &i in trials {
+        let t = &data.trials[i];
+        h.write(t.subject.as_bytes());
+        h.write(&[0]);
+        h.write(t.trial.as_bytes());
+        h.write(&[0]);
+        h.write(&(t.len as u64).to_le_bytes());
+        for v in t.x.iter().chain(&t.y) {
+            h.write(&v.to_bits().to_le_bytes());
+        }
+    }
+    h.finish()
+}
+
+/// Window ends of a trial: `n - 1, n - 1 + stride, …` while `end + s < len`.
+pub fn window_ends(len: usize, n: usize, s: usize, stride: usize) -> impl Iterator<Item = usize> {
+    let last = len.checked_sub(s + 1); // largest end with end + s < len
+    let start = n - 1;
+    let stop = match last {
+        Some(l) if l >= start => l + 1,
+        _ => start,
+    };
+    (start..stop).step_by(stride.max(1))
+}
+
+/// A window: trial index and the index of its last input frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Window {
+    pub trial: u32,
+    pub end: u32,
+}
+
+/// Normalised copies of the trials (inputs and targets), and the windows of each part.
+pub struct Prepared {
+    pub n: usize,
+    pub s: usize,
+    pub inputs: usize,
+    pub outputs: usize,
+    /// Per trial: normalised inputs [len][I].
+    pub xn: Vec<Vec<f32>>,
+    /// Per trial: normalised targets [len][K].
+    pub yn: Vec<Vec<f32>>,
+    pub in_mean: Vec<f32>,
+    pub in_std: Vec<f32>,
+    pub out_mean: Vec<f32>,
+    pub out_std: Vec<f32>,
+    pub train: Vec<Window>,
+    pub val: Vec<Window>,
+}
+
+impl Prepared {
+    pub fn new(data: &Data, parts: &Parts, n: usize, s: usize, stride: usize) -> Prepared {
+        let (ni, no) = (data.n_inputs(), data.n_outputs());
+        let mut train = Vec::new();
+        let mut val = Vec::new();
+        for &i in &parts.train {
+            let ends: Vec<usize> = window_ends(data.trials[i].len, n, s, stride).collect();
+            let cut = if parts.val_tail_of_train {
+                ends.len() - (ends.len() / 10).max(1).min(ends.len().saturating_sub(1))
+            } else {
+                ends.len()
+            };
+            for (k, &e) in ends.iter().enumerate() {
+                let w = Window {
+                    trial: i as u32,
+                    end: e as u32,
+                };
+                if k < cut { train.push(w) } else { val.push(w) }
+            }
+        }
+        for &i in &parts.val {
+            for e in window_ends(data.trials[i].len, n, s, stride) {
+                val.push(Window {
+                    trial: i as u32,
+                    end: e as u32,
+                });
+            }
+        }
+        let fit: Vec<&[f32]> = parts
+            .train
+            .iter()
+            .map(|&i| data.trials[i].x.as_slice())
+            .collect();
+        let (in_mean, in_std) = mean_std(&fit, ni);
+        let fit: Vec<&[f32]> = parts
+            .train
+            .iter()
+            .map(|&i| data.trials[i].y.as_slice())
+            .collect();
+        let (out_mean, out_std) = mean_std(&fit, no);
+        let norm = |v: &[f32], w: usize, m: &[f32], sd: &[f32]| -> Vec<f32> {
+            v.chunks_exact(w)
+                .flat_map(|row| {
+                    row.iter()
+                        .zip(m.iter().zip(sd))
+                        .map(|(x, (m, s))| (x - m) / s)
+                })
+                .collect()
+        };
+        let used: BTreeSet<usize> = parts.train.iter().chain(&parts.val).copied().collect();
+        let mut xn = vec![Vec::new(); data.trials.len()];
+        let mut yn = vec![Vec::new(); data.trials.len()];
+        for &i in &used {
+            xn[i] = norm(&data.trials[i].x, ni, &in_mean, &in_std);
+            yn[i] = norm(&data.trials[i].y, no, &out_mean, &out_std);
+        }
+        Prepared {
+            n,
+            s,
+            inputs: ni,
+            outputs: no,
+            xn,
+            yn,
+            in_mean,
+            in_std,
+            out_mean,
+            out_std,
+            train,
+            val,
+        }
+    }
+
+    /// Fills a batch: inputs [B][n][I] and targets [B][K] for these windows.
+    pub fn fill(&self, windows: &[Window], x: &mut Vec<f32>, y: &mut Vec<f32>) {
+        x.clear();
+        y.clear();
+        let (n, ni, no) = (self.n, self.inputs, self.outputs);
+        for w in windows {
+            let (t, e) = (w.trial as usize, w.end as usize);
+            x.extend_from_slice(&self.xn[t][(e + 1 - n) * ni..(e + 1) * ni]);
+            let ty = e + self.s;
+            y.extend_from_slice(&self.yn[t][ty * no..(ty + 1) * no]);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn window_ends_respect_n_s_and_stride() {
+        let v: Vec<usize> = window_ends(50, 20, 20, 5).collect();
+        assert_eq!(v, [19, 24, 29]); // 29 + 20 = 49 < 50
+        assert_eq!(window_ends(39, 20, 20, 5).count(), 0);
+        assert_eq!(window_ends(40, 20, 20, 5).collect::<Vec<_>>(), [19]);
+        assert_eq!(window_ends(3, 1, 0, 1).collect::<Vec<_>>(), [0, 1, 2]);
+    }
+
+    #[test]
+    fn mean_std_and_constant_channels() {
+        let a = [1.0f32, 5.0, 3.0, 5.0];
+        let (m, s) = mean_std(&[&a], 2);
+        assert_eq!(m, [2.0, 5.0]);
+        assert_eq!(s, [1.0, 1.0]);
+        let b = [0.0f32, 10.0];
+        let (m, s) = mean_std(&[&b], 1);
+        assert_eq!((m[0], s[0]), (5.0, 5.0));
+    }
+
+    fn fake(subjects: &[&str], trials: usize, random: &[usize]) -> Data {
+        let mut ts = Vec::new();
+        for s in subjects {
+            for k in 0..trials {
+                ts.push(TrialData {
+                    subject: s.to_string(),
+                    trial: format!("t{:02}", k + 1),
+                    random: random.contains(&k),
+                    len: 100,
+                    x: vec![0.0; 600],
+                    y: vec![0.0; 100],
+                });
+            }
+        }
+        Data {
+            sites: vec!["a".into()],
+            force_mask: 1 << 2,
+            inputs: ModelMeta::input_names(&["a".into()]),
+            outputs: vec!["left_toe".into()],
+            force_unit: "N".into(),
+            trials: ts,
+            subjects: subjects.iter().map(|s| s.to_string()).collect(),
+        }
+    }
+
+    #[test]
+    fn paper_split_tests_last_patterned_and_first_random() {
+        let d = fake(&["s01", "s02"], 10, &[8, 9]);
+        let (p, notes) = split(&d, &Split::Paper("s02".into()), |_| 10, 0.1, 1).unwrap();
+        assert!(notes.is_empty());
+        assert_eq!(p.test, [17, 18]); // s02/t08 (last patterned), s02/t09 (first random)
+        assert_eq!(p.train.len() + p.val.len(), 8);
+        assert_eq!(p.val.len(), 1);
+        assert!(
+            p.train
+                .iter()
+                .chain(&p.val)
+                .all(|&i| (10..20).contains(&i) && !p.test.contains(&i))
+        );
+
+        let (p, _) = split(&d, &Split::Pooled, |_| 10, 0.1, 1).unwrap();
+        assert_eq!(p.test, [7, 8, 17, 18]);
+        assert_eq!(p.train.len() + p.val.len(), 16);
+        assert_eq!(p.val.len(), 2);
+
+        let (p, _) = split(&d, &Split::Loso(vec!["s01".into()]), |_| 10, 0.1, 1).unwrap();
+        assert_eq!(p.test, (0..10).collect::<Vec<_>>());
+        assert_eq!(p.train.len() + p.val.len(), 10);
+
+        assert!(split(&d, &Split::Loso(vec!["s07".into()]), |_| 10, 0.1, 1).is_err());
+        assert!(split(&d, &Split::Paper("nobody".into()), |_| 10, 0.1, 1).is_err());
+        // seeds choose different validation trials, deterministically
+        let a = split(&d, &Split::Pooled, |_| 10, 0.1, 1).unwrap().0;
+        let b = split(&d, &Split::Pooled, |_| 10, 0.1, 1).unwrap().0;
+        assert_eq!(a, b);
+    }
+
+    #[test]
+    fn no_random_trials_falls_back_to_the_last_two() {
+        let d = fake(&["s01"], 4, &[]);
+        let (p, notes) = split(&d, &Split::Paper("s01".into()), |_| 10, 0.1, 1).unwrap();
+        assert_eq!(p.test, [2, 3]);
+        assert_eq!(notes.len(), 1);
+        assert!(p.val_tail_of_train || !p.val.is_empty());
+    }
+}
