@@ -1,1 +1,390 @@
-fn main() {}
+//! `exo`: the main job. Runs the whole pipeline (by default: the simulated subject walking the
+//! paper's protocol, the bundled model, the emulated board) under the supervisor, shows live what
+//! happens, and prints a summary on exit (Ctrl-C or `--duration`).
+//!
+//! The live view and the summary come from read-only observer subscriptions ([`exo_observe`]):
+//! they can fall behind and miss samples, never slow a stage.
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::Parser;
+use exo_observe::{Accuracy, Chain, Hop};
+use exo_predict::gait::GaitConfig;
+use exo_shared::bus::{self, Bus};
+use exo_shared::payload::*;
+use exo_shared::{clock, logging, shutdown::Shutdown, topics};
+use exo_supervisor::{Pipeline, Supervisor, SupervisorEvent};
+
+/// The default pipeline, also at `tools/exo/pipeline.toml`.
+const DEFAULT_PIPELINE: &str = include_str!("../pipeline.toml");
+
+/// Runs the exoskeleton controller end to end with a live view and a summary.
+#[derive(Parser, Debug)]
+#[command(version, about)]
+struct Args {
+    /// Stop after this many seconds (default: run until Ctrl-C).
+    #[arg(long)]
+    duration: Option<f64>,
+    /// Pipeline file (default: the built-in one, `tools/exo/pipeline.toml`).
+    #[arg(long)]
+    pipeline: Option<PathBuf>,
+    /// Output directory: service logs in `<out>/logs`, the summary in `<out>/summary.json`.
+    #[arg(long, default_value = "out")]
+    out: PathBuf,
+    /// Bus prefix (default: EXO_BUS_PREFIX, else "exo_").
+    #[arg(long)]
+    prefix: Option<String>,
+    /// No per-second lines, only the summary.
+    #[arg(long)]
+    quiet: bool,
+}
+
+fn main() -> ExitCode {
+    logging::init();
+    match run(Args::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("exo: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+struct Observers {
+    imu: bus::Sub<ImuSample>,
+    plantar: bus::Sub<PlantarSample>,
+    frames: bus::Sub<Frame>,
+    predictions: bus::Sub<Prediction>,
+    commands: bus::Sub<AssistCommand>,
+    events: bus::Sub<ActuatorEvent>,
+}
+
+#[derive(Default)]
+struct Live {
+    last_active_frame: Option<u64>,
+    horizon: u32,
+    model_id: u64,
+    assists: [u64; FEET],
+    restarts: u64,
+}
+
+fn run(args: Args) -> anyhow::Result<()> {
+    let shutdown = Shutdown::install().context("installing signal handlers")?;
+    let mut pipeline = match &args.pipeline {
+        Some(p) => Pipeline::from_file(p)?,
+        None => Pipeline::from_str(
+            DEFAULT_PIPELINE,
+            "built-in pipeline (tools/exo/pipeline.toml)",
+        )?,
+    };
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let out = std::fs::canonicalize(&args.out)?;
+    if args.pipeline.is_none() {
+        pipeline.log_dir = out.join("logs");
+    }
+    if let Some(p) = &args.prefix {
+        pipeline.bus_prefix = p.clone();
+    }
+    let prefix = pipeline.bus_prefix.clone();
+    let log_dir = pipeline.log_dir.clone();
+    println!(
+        "exo: starting {} services on bus prefix {prefix:?} (logs in {})",
+        pipeline.services.len(),
+        log_dir.display()
+    );
+
+    // Observers first, so the first samples are seen.
+    let bus = Bus::open_with_prefix("exo-monitor", &prefix)?;
+    let obs = Observers {
+        imu: bus.observer(&topics::IMU, 1024)?,
+        plantar: bus.observer(&topics::PLANTAR, 256)?,
+        frames: bus.observer(&topics::FRAMES, 128)?,
+        predictions: bus.observer(&topics::PREDICTIONS, 128)?,
+        commands: bus.observer(&topics::COMMANDS, 64)?,
+        events: bus.observer(&topics::ACTUATOR_EVENTS, 256)?,
+    };
+    let mut sup = Supervisor::start_with(pipeline, &shutdown)?;
+    println!("exo: all services ready; Ctrl-C to stop");
+
+    let t_start = clock::now_ns();
+    let until = args.duration.map(|d| t_start + (d * 1e9) as u64);
+    let mut chain = Chain::new();
+    let mut acc = Accuracy::new(&GaitConfig::default())?;
+    let mut live = Live::default();
+    let mut next_line = t_start + 1_000_000_000;
+    let mut prev_counts = chain.counts;
+    let stdout = std::io::stdout();
+    while !shutdown.requested() && until.is_none_or(|u| clock::now_ns() < u) {
+        obs.frames.wait(Duration::from_millis(50))?;
+        drain(&obs, &mut chain, &mut acc, &mut live)?;
+        for ev in sup.poll()? {
+            if matches!(ev, SupervisorEvent::Restarted { .. }) {
+                live.restarts += 1;
+            }
+            println!("exo: {ev}");
+        }
+        let now = clock::now_ns();
+        if now >= next_line {
+            next_line += 1_000_000_000;
+            let line = live_line(&mut chain, &mut acc, &live, &prev_counts, now - t_start);
+            prev_counts = chain.counts;
+            if !args.quiet {
+                let mut o = stdout.lock();
+                let _ = writeln!(o, "{line}");
+            }
+        }
+    }
+    let elapsed = clock::now_ns() - t_start;
+    let statuses = sup.status();
+    let report = sup.stop()?;
+    // What was still in flight when the services stopped.
+    drain(&obs, &mut chain, &mut acc, &mut live)?;
+    let summary = summary(&chain, &acc, &live, elapsed, &prefix, &statuses);
+    println!("{}", summary.0);
+    let path = out.join("summary.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&summary.1)?)
+        .with_context(|| format!("writing {}", path.display()))?;
+    let killed: Vec<&str> = report
+        .stopped
+        .iter()
+        .filter(|s| s.how == exo_supervisor::StopHow::Killed)
+        .map(|s| s.name.as_str())
+        .collect();
+    println!(
+        "exo: {} services stopped{}; summary written to {}",
+        report.stopped.len(),
+        if killed.is_empty() {
+            String::new()
+        } else {
+            format!(" ({} needed SIGKILL)", killed.join(", "))
+        },
+        path.display()
+    );
+    for (name, e) in &report.errors {
+        eprintln!("exo: stopping {name}: {e}");
+    }
+    Ok(())
+}
+
+fn drain(
+    obs: &Observers,
+    chain: &mut Chain,
+    acc: &mut Accuracy,
+    live: &mut Live,
+) -> anyhow::Result<()> {
+    obs.imu.drain(|s| chain.imu(s))?;
+    obs.plantar.drain(|s| chain.plantar(s))?;
+    obs.frames.drain(|f| {
+        chain.frame(f);
+        acc.frame(f);
+    })?;
+    obs.predictions.drain(|p| {
+        chain.prediction(p);
+        if p.role == role::ACTIVE && live.last_active_frame.is_none_or(|k| p.frame_index > k) {
+            live.last_active_frame = Some(p.frame_index);
+            live.horizon = p.horizon;
+            live.model_id = p.model_id;
+            acc.prediction(p);
+        }
+    })?;
+    obs.commands.drain(|c| {
+        chain.command(c);
+        if (c.side as usize) < FEET {
+            live.assists[c.side as usize] += 1;
+        }
+    })?;
+    obs.events.drain(|e| {
+        chain.actuator_event(e);
+        if e.kind == actuator_event::STARTED {
+            let t = if e.t_board_host_ns != 0 {
+                e.t_board_host_ns
+            } else {
+                e.t_host_ns
+            };
+            acc.motor_start(e.side, t);
+        }
+    })?;
+    Ok(())
+}
+
+fn live_line(
+    chain: &mut Chain,
+    acc: &mut Accuracy,
+    live: &Live,
+    prev: &exo_observe::chain::Counts,
+    since_ns: u64,
+) -> String {
+    let c = chain.counts;
+    let latest = acc.latest_toe;
+    let toe = |foot: usize| {
+        let (m, p) = latest[foot];
+        match p {
+            Some(p) => format!("{m:4.0}/{p:4.0}"),
+            None => format!("{m:4.0}/   -"),
+        }
+    };
+    let mae = acc
+        .take_window_mae()
+        .map_or("   -".to_string(), |m| format!("{m:4.1}"));
+    let dm = chain.take_window(Hop::MeasureToReceive);
+    let dc = chain.take_window(Hop::FrameToPrediction);
+    let dr = chain.take_window(Hop::CommandToMotor);
+    for h in Hop::ALL {
+        if !matches!(
+            h,
+            Hop::MeasureToReceive | Hop::FrameToPrediction | Hop::CommandToMotor
+        ) {
+            chain.take_window(h);
+        }
+    }
+    format!(
+        "[{:4.0} s] imu {:4}/s insole {:3}/s frames {:3}/s pred {:3}/s | toe meas/pred L {} R {} N | MAE {mae} N | assists L {} R {} (late {}, dropped {}) | ms p50/p99/max dm {} dc {} dr {}",
+        since_ns as f64 * 1e-9,
+        c.imu - prev.imu,
+        c.plantar - prev.plantar,
+        c.frames - prev.frames,
+        c.predictions - prev.predictions,
+        toe(0),
+        toe(1),
+        live.assists[0],
+        live.assists[1],
+        c.late_commands,
+        c.dropped_assists,
+        dm.ms(1),
+        dc.ms(2),
+        dr.ms(1),
+    )
+}
+
+fn opt(v: Option<f64>, unit: &str, digits: usize) -> String {
+    v.map_or("-".into(), |v| format!("{v:.digits$} {unit}"))
+}
+
+fn summary(
+    chain: &Chain,
+    acc: &Accuracy,
+    live: &Live,
+    elapsed_ns: u64,
+    prefix: &str,
+    statuses: &[exo_supervisor::ServiceStatus],
+) -> (String, serde_json::Value) {
+    let c = chain.counts;
+    let force = acc.force_report();
+    let timing = acc.timing_report();
+    let mut s = String::new();
+    let w = &mut s;
+    use std::fmt::Write as _;
+    let _ = writeln!(
+        w,
+        "\n== exo summary: {:.1} s on bus {prefix:?} ==",
+        elapsed_ns as f64 * 1e-9
+    );
+    let _ = writeln!(w, "raw samples     {} IMU, {} insole", c.imu, c.plantar);
+    let _ = writeln!(w, "frames          {}", c.frames);
+    let _ = writeln!(
+        w,
+        "predictions     {} acted-on (horizon s = {} frames, model {:016x}), {} shadow",
+        c.predictions, live.horizon, live.model_id, c.shadow_predictions
+    );
+    let _ = writeln!(
+        w,
+        "assists         {} sent (left {}, right {}; {} late), {} dropped, {} motor starts, {} safe-state entries",
+        c.commands,
+        live.assists[0],
+        live.assists[1],
+        c.late_commands,
+        c.dropped_assists,
+        c.motor_starts,
+        c.safe_states
+    );
+    let _ = writeln!(
+        w,
+        "force error     MAE {} over {} cell values   (paper: 33.9 N without, 40.3 N with the exoskeleton)",
+        opt(force.mae_n, "N", 1),
+        force.scored
+    );
+    let mut cells = String::new();
+    for foot in 0..FEET {
+        for slot in 0..MAX_CELLS {
+            if let Some(v) = force.mae_per_cell_n[foot][slot] {
+                let _ = write!(cells, " {}_{} {v:.1}", side::NAMES[foot], cell::NAMES[slot]);
+            }
+        }
+    }
+    let _ = writeln!(w, "  per cell (N) {cells}");
+    let _ = writeln!(
+        w,
+        "assist timing   predicted vs measured swing onset: walking {} (n = {}), start of walking {} (n = {})   (paper: 0.055 s, 0.093 s)",
+        opt(timing.predicted_walking_s, "s", 3),
+        timing.reference_walking,
+        opt(timing.predicted_start_s, "s", 3),
+        timing.reference_start
+    );
+    let _ = writeln!(
+        w,
+        "  motor start − measured swing onset: mean {} (|mean| {}, n = {}); {} predicted onsets unmatched",
+        opt(timing.motor_signed_s, "s", 3),
+        opt(timing.motor_abs_s, "s", 3),
+        timing.motor_matched,
+        timing.unmatched_predicted
+    );
+    let _ = writeln!(
+        w,
+        "latency (ms)    {:<28} {:>8} {:>8} {:>8} {:>8}",
+        "hop", "p50", "p99", "max", "count"
+    );
+    let mut hops = serde_json::Map::new();
+    for h in Hop::ALL {
+        let m = chain.summary(h);
+        let f = |ns: u64| ns as f64 / 1e6;
+        let _ = writeln!(
+            w,
+            "                {:<28} {:>8.3} {:>8.3} {:>8.3} {:>8}",
+            h.name(),
+            f(m.p50_ns),
+            f(m.p99_ns),
+            f(m.max_ns),
+            m.count
+        );
+        hops.insert(
+            h.name().to_string(),
+            serde_json::to_value(m).unwrap_or_default(),
+        );
+    }
+    let total = chain.summary(Hop::Total);
+    let horizon_ns = live.horizon as u64 * FRAME_PERIOD_NS;
+    let rec = chain.recommended_horizon(10_000_000);
+    if total.count > 0 {
+        let _ = writeln!(
+            w,
+            "t_d             p99 {:.1} ms against the horizon s × 10 ms = {} ms: margin {:.1} ms; smallest s with 10 ms to spare at p99: {}",
+            total.p99_ns as f64 / 1e6,
+            horizon_ns / 1_000_000,
+            (horizon_ns as f64 - total.p99_ns as f64) / 1e6,
+            rec.map_or("-".into(), |s| s.to_string())
+        );
+    }
+    let restarts: Vec<String> = statuses
+        .iter()
+        .map(|st| format!("{} {}", st.name, st.restarts))
+        .collect();
+    let _ = writeln!(w, "restarts        {}", restarts.join(", "));
+    let json = serde_json::json!({
+        "elapsed_s": elapsed_ns as f64 * 1e-9,
+        "prefix": prefix,
+        "counts": c,
+        "horizon_frames": live.horizon,
+        "model_id": format!("{:016x}", live.model_id),
+        "force": force,
+        "timing": timing,
+        "latency": hops,
+        "recommended_horizon_frames": rec,
+        "restarts": statuses.iter().map(|st| (st.name.clone(), st.restarts)).collect::<std::collections::BTreeMap<_, _>>(),
+    });
+    (s, json)
+}
