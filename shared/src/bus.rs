@@ -148,16 +148,22 @@ impl Bus {
             .max_nodes(topic.max_publishers + topic.max_subscribers)
             .open_or_create()
             .map_err(|e| svc_err("open publish-subscribe", topic.name, e))?;
+        let event_name: ServiceName = topic
+            .event
+            .try_into()
+            .map_err(|e| svc_err("name", topic.event, e))?;
+        // A shared event service serves every topic that notifies it: size it for two.
+        let share = if topic.event == topic.name { 1 } else { 2 };
         let event = self
             .node
-            .service_builder(&name)
+            .service_builder(&event_name)
             .event()
-            .max_notifiers(topic.max_publishers)
-            .max_listeners(topic.max_subscribers)
-            .max_nodes(topic.max_publishers + topic.max_subscribers)
+            .max_notifiers(topic.max_publishers * share)
+            .max_listeners(topic.max_subscribers * share)
+            .max_nodes((topic.max_publishers + topic.max_subscribers) * share)
             .notifier_dead_event(EventId::new(EVENT_NOTIFIER_DEAD))
             .open_or_create()
-            .map_err(|e| svc_err("open event", topic.name, e))?;
+            .map_err(|e| svc_err("open event", topic.event, e))?;
         Ok((pubsub, event))
     }
 

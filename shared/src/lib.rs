@@ -24,6 +24,7 @@ pub mod dataset;
 pub mod logging;
 pub mod payload;
 pub mod ready;
+pub mod recording;
 pub mod shutdown;
 pub mod topics;
 

@@ -330,6 +330,13 @@ pub struct ActuatorEvent {
     pub _pad: u32,
 }
 
+/// The versioned type name a payload travels under (its `#[type_name]`).
+pub fn type_name_of<T: ZeroCopySend>() -> &'static str {
+    // SAFETY: reading the name has no precondition; the trait marks it unsafe only because
+    // implementing it wrongly would break layout guarantees.
+    unsafe { <T as ZeroCopySend>::type_name() }
+}
+
 /// Compile-time layout checks: size and the offset of the last field. A layout change must
 /// update these and bump the `type_name` version.
 macro_rules! layout {
@@ -359,6 +366,12 @@ mod tests {
         f.force_valid = 1 << (MAX_CELLS + cell::TOE);
         assert!(f.has_force(1, cell::TOE));
         assert!(!f.has_force(0, cell::TOE));
+    }
+
+    #[test]
+    fn type_names_are_versioned() {
+        assert_eq!(type_name_of::<ImuSample>(), "exo::ImuSample.v1");
+        assert_eq!(type_name_of::<Frame>(), "exo::Frame.v1");
     }
 
     #[test]

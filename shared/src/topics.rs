@@ -7,10 +7,14 @@
 use crate::payload::*;
 
 /// A publish-subscribe topic: its name, payload type and limits. Each topic is paired with an
-/// event service of the same name that publishers notify after each send.
+/// event service that publishers notify after sending; usually it has the topic's name, but
+/// topics read together by one consumer share one (the raw streams: the resampler sleeps on a
+/// single listener and any raw sample wakes it).
 pub struct Topic<T> {
     /// Service name (without the bus prefix, which goes into the iceoryx2 config).
     pub name: &'static str,
+    /// Name of the event service publishers notify.
+    pub event: &'static str,
     /// Largest subscriber buffer the service allows.
     pub max_buffer: usize,
     /// Buffer a control-path subscriber asks for (observers ask for less, see `Bus::observe`).
@@ -25,12 +29,14 @@ pub struct Topic<T> {
 impl<T> Topic<T> {
     const fn new(
         name: &'static str,
+        event: &'static str,
         buffer: usize,
         max_publishers: usize,
         max_subscribers: usize,
     ) -> Self {
         Self {
             name,
+            event,
             max_buffer: buffer,
             buffer,
             max_publishers,
@@ -40,18 +46,23 @@ impl<T> Topic<T> {
     }
 }
 
+/// The event service both raw streams notify.
+pub const RAW_EVENT: &str = "exo/raw";
+
 /// Raw IMU samples, 1000 Hz per sensor, delivered in radio bursts.
-pub const IMU: Topic<ImuSample> = Topic::new("exo/raw/imu", 1024, 4, 8);
+pub const IMU: Topic<ImuSample> = Topic::new("exo/raw/imu", RAW_EVENT, 1024, 4, 8);
 /// Raw insole samples, 200 Hz per foot.
-pub const PLANTAR: Topic<PlantarSample> = Topic::new("exo/raw/plantar", 256, 4, 8);
+pub const PLANTAR: Topic<PlantarSample> = Topic::new("exo/raw/plantar", RAW_EVENT, 256, 4, 8);
 /// 100 Hz frames from the resampler.
-pub const FRAMES: Topic<Frame> = Topic::new("exo/frames", 128, 4, 8);
+pub const FRAMES: Topic<Frame> = Topic::new("exo/frames", "exo/frames", 128, 4, 8);
 /// Predictions, one per frame per predictor (two predictors during a live swap).
-pub const PREDICTIONS: Topic<Prediction> = Topic::new("exo/predictions", 128, 4, 8);
+pub const PREDICTIONS: Topic<Prediction> =
+    Topic::new("exo/predictions", "exo/predictions", 128, 4, 8);
 /// Assist commands written to the board (for observers).
-pub const COMMANDS: Topic<AssistCommand> = Topic::new("exo/commands", 64, 4, 8);
+pub const COMMANDS: Topic<AssistCommand> = Topic::new("exo/commands", "exo/commands", 64, 4, 8);
 /// Actuator and board events (for observers).
-pub const ACTUATOR_EVENTS: Topic<ActuatorEvent> = Topic::new("exo/actuator-events", 256, 4, 8);
+pub const ACTUATOR_EVENTS: Topic<ActuatorEvent> =
+    Topic::new("exo/actuator-events", "exo/actuator-events", 256, 4, 8);
 
 /// Event id a publisher notifies with after a send.
 pub const EVENT_DATA: usize = 1;

@@ -27,7 +27,10 @@ fn publish_wake_and_drain_in_order() {
     let mut got = vec![];
     let d = sub.drain(|f| got.push((f.index, f.t_pub_ns))).unwrap();
     assert_eq!(d.samples, 10);
-    assert_eq!(got.iter().map(|g| g.0).collect::<Vec<_>>(), (0..10).collect::<Vec<_>>());
+    assert_eq!(
+        got.iter().map(|g| g.0).collect::<Vec<_>>(),
+        (0..10).collect::<Vec<_>>()
+    );
     assert!(got.iter().all(|g| g.1 > 0), "publish stamp set");
     // the observer's small buffer kept only the newest samples: it lost the old ones and
     // the publisher was never blocked
@@ -48,6 +51,9 @@ fn bad_prefix_is_refused() {
     assert!(config_for("").is_err());
     assert!(config_for("a/b").is_err());
     assert!(config_for("ok_1.x-").is_ok());
-    let e = Bus::open_with_prefix("x", "bad prefix").err().unwrap().to_string();
+    let e = Bus::open_with_prefix("x", "bad prefix")
+        .err()
+        .unwrap()
+        .to_string();
     assert!(e.contains("bad prefix"), "{e}");
 }

@@ -16,6 +16,9 @@ enum Source {
     Sim,
     /// A dataset (directory or one trial CSV) replayed row by row.
     Replay,
+    /// A raw recording of `exo-record` (`--session DIR`), replayed sample by sample with its
+    /// original timing.
+    Recording,
 }
 
 /// Publishes raw sensor samples at their native rates, in real time.
@@ -35,6 +38,9 @@ struct Args {
     /// Replay: dataset directory or one trial CSV.
     #[arg(long, required_if_eq("source", "replay"))]
     dataset: Option<PathBuf>,
+    /// Recording: the session directory.
+    #[arg(long, required_if_eq("source", "recording"))]
+    session: Option<PathBuf>,
     /// Replay: only this subject.
     #[arg(long)]
     subject: Option<String>,
@@ -95,6 +101,21 @@ fn run(args: Args) -> anyhow::Result<()> {
             (
                 format!("replay of {n} trial(s) from {}", path.display()),
                 Box::new(r),
+            )
+        }
+        Source::Recording => {
+            let dir = args.session.as_ref().expect("clap requires --session");
+            let session = exo_shared::recording::read_session(dir)
+                .with_context(|| format!("reading the recording {}", dir.display()))?;
+            let mut raw = exo_resample::merge_by_receipt(&session.imu, &session.plantar);
+            exo_resample::shift_for_replay(&mut raw, start);
+            (
+                format!(
+                    "replay of the recording {} ({} samples)",
+                    dir.display(),
+                    raw.len()
+                ),
+                Box::new(raw.into_iter()),
             )
         }
     };

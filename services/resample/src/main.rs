@@ -56,7 +56,8 @@ fn run(args: Args) -> anyhow::Result<()> {
     let mut last_report = clock::now_ns();
     while !shutdown.requested() {
         let now = clock::now_ns();
-        // Sleep until samples arrive, or until the next frame's deadline passes.
+        // Sleep until samples arrive (both raw streams notify the one event service the IMU
+        // listener is on), or until the next frame's deadline passes.
         let timeout = r
             .next_deadline_ns()
             .map(|d| d.saturating_sub(now).clamp(1_000_000, 100_000_000))
