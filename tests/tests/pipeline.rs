@@ -1,0 +1,301 @@
+//! The whole pipeline as separate processes under the supervisor, each test on its own bus.
+
+use std::path::Path;
+use std::time::Duration;
+
+use exo_shared::bus::Bus;
+use exo_shared::payload::actuator_event;
+use exo_shared::topics;
+use exo_tests::*;
+
+/// A pipeline file running the four services from the build directory.
+fn write_pipeline(dir: &Path, prefix: &str, acquire_args: &[&str]) -> std::path::PathBuf {
+    let b = |n: &str| bin(n).display().to_string();
+    let args = acquire_args
+        .iter()
+        .map(|a| format!("{a:?}"))
+        .collect::<Vec<_>>()
+        .join(", ");
+    let text = format!(
+        r#"
+[bus]
+prefix = "{prefix}"
+[supervisor]
+log_dir = "logs"
+ready_timeout_ms = 15000
+stop_grace_ms = 3000
+[[service]]
+name = "actuate"
+command = "{}"
+args = ["--board", "emulated"]
+restart = "on-failure"
+restart_delay_ms = 100
+[[service]]
+name = "predict"
+command = "{}"
+restart = "on-failure"
+restart_delay_ms = 100
+[[service]]
+name = "resample"
+command = "{}"
+restart = "on-failure"
+restart_delay_ms = 100
+[[service]]
+name = "acquire"
+command = "{}"
+args = [{args}]
+restart = "on-failure"
+restart_delay_ms = 100
+"#,
+        b("exo-actuate"),
+        b("exo-predict"),
+        b("exo-resample"),
+        b("exo-acquire"),
+    );
+    let p = dir.join("pipeline.toml");
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+/// Counts of what an observer saw.
+#[derive(Default, Debug, Clone, Copy)]
+struct Seen {
+    frames: u64,
+    predictions: u64,
+    commands: u64,
+    motor_starts: u64,
+}
+
+struct Observer {
+    _bus: Bus,
+    frames: exo_shared::bus::Sub<exo_shared::Frame>,
+    predictions: exo_shared::bus::Sub<exo_shared::Prediction>,
+    commands: exo_shared::bus::Sub<exo_shared::AssistCommand>,
+    events: exo_shared::bus::Sub<exo_shared::ActuatorEvent>,
+    seen: Seen,
+}
+
+impl Observer {
+    fn new(prefix: &str) -> Self {
+        let bus = Bus::open_with_prefix("test-observer", prefix).unwrap();
+        Self {
+            frames: bus.observer(&topics::FRAMES, 128).unwrap(),
+            predictions: bus.observer(&topics::PREDICTIONS, 128).unwrap(),
+            commands: bus.observer(&topics::COMMANDS, 64).unwrap(),
+            events: bus.observer(&topics::ACTUATOR_EVENTS, 256).unwrap(),
+            _bus: bus,
+            seen: Seen::default(),
+        }
+    }
+
+    fn poll(&mut self) -> Seen {
+        let s = &mut self.seen;
+        self.frames.drain(|_| s.frames += 1).unwrap();
+        self.predictions.drain(|_| s.predictions += 1).unwrap();
+        self.commands.drain(|_| s.commands += 1).unwrap();
+        self.events
+            .drain(|e| {
+                if e.kind == actuator_event::STARTED {
+                    s.motor_starts += 1
+                }
+            })
+            .unwrap();
+        *s
+    }
+
+    /// Polls until `pred` holds or `timeout` passes.
+    fn until(&mut self, timeout: Duration, pred: impl Fn(&Seen) -> bool) -> Seen {
+        eventually(timeout, || {
+            let s = self.poll();
+            pred(&s).then_some(s)
+        })
+        .unwrap_or_else(|| self.poll())
+    }
+}
+
+fn pid_of(prefix: &str, comm: &str) -> Option<i32> {
+    processes_on_bus(prefix).into_iter().find(|pid| {
+        std::fs::read_to_string(format!("/proc/{pid}/comm"))
+            .is_ok_and(|c| c.trim() == &comm[..comm.len().min(15)])
+    })
+}
+
+/// Stops the supervisor with SIGINT and checks that no process and no shared memory remain.
+fn stop_and_check_clean(mut sup: Proc, prefix: &str, obs: Option<Observer>, logs: &Path) {
+    drop(obs); // the test's own node
+    sup.signal(libc::SIGINT);
+    let status = sup.wait_timeout(Duration::from_secs(20));
+    let log = read(&logs.join("supervisor.log"));
+    assert!(
+        status.is_some(),
+        "supervisor did not stop on SIGINT:\n{log}"
+    );
+    assert!(
+        status.unwrap().success(),
+        "supervisor exit {status:?}:\n{log}"
+    );
+    let left = eventually(Duration::from_secs(5), || {
+        let p = processes_on_bus(prefix);
+        p.is_empty().then_some(())
+    });
+    assert!(
+        left.is_some(),
+        "processes left on the bus: {:?}",
+        processes_on_bus(prefix)
+    );
+    let files: Vec<_> = bus_files(prefix)
+        .into_iter()
+        .filter(|p| !is_persistent(p))
+        .collect();
+    assert!(
+        files.is_empty(),
+        "shared memory / service files left behind: {files:?}"
+    );
+    remove_bus_files(prefix);
+}
+
+fn start_supervisor(dir: &Path, prefix: &str, acquire_args: &[&str]) -> Proc {
+    let pipeline = write_pipeline(dir, prefix, acquire_args);
+    let p = pipeline.display().to_string();
+    Proc::spawn(
+        "exo-supervisor",
+        &["--pipeline", &p],
+        prefix,
+        &dir.join("supervisor.log"),
+    )
+}
+
+#[test]
+fn frames_flow_end_to_end_and_ctrl_c_leaves_nothing_behind() {
+    let dir = temp_dir("flow");
+    let prefix = unique_prefix();
+    let mut obs = Observer::new(&prefix);
+    let sup = start_supervisor(&dir, &prefix, &["--source", "sim"]);
+    let seen = obs.until(Duration::from_secs(40), |s| {
+        s.frames >= 300 && s.predictions >= 200 && s.motor_starts >= 2
+    });
+    let logs = dir.join("logs");
+    assert!(
+        seen.frames >= 300
+            && seen.predictions >= 200
+            && seen.commands >= 2
+            && seen.motor_starts >= 2,
+        "{seen:?}\nsupervisor:\n{}\nactuate:\n{}",
+        read(&dir.join("supervisor.log")),
+        read(&logs.join("actuate.log"))
+    );
+    stop_and_check_clean(sup, &prefix, Some(obs), &dir);
+}
+
+#[test]
+fn kill_9_of_a_middle_stage_is_restarted_and_the_flow_resumes() {
+    let dir = temp_dir("kill9");
+    let prefix = unique_prefix();
+    let mut obs = Observer::new(&prefix);
+    let sup = start_supervisor(&dir, &prefix, &["--source", "sim"]);
+    let before = obs.until(Duration::from_secs(30), |s| s.predictions >= 100);
+    assert!(
+        before.predictions >= 100,
+        "no flow before the kill: {before:?}"
+    );
+    for stage in ["exo-resample", "exo-predict"] {
+        let pid = pid_of(&prefix, stage).unwrap_or_else(|| panic!("{stage} not running"));
+        // SAFETY: kill(2) of a process this test's supervisor started.
+        unsafe { libc::kill(pid, libc::SIGKILL) };
+        let restarted = eventually(Duration::from_secs(15), || {
+            pid_of(&prefix, stage).filter(|p| *p != pid)
+        });
+        assert!(
+            restarted.is_some(),
+            "{stage} was not restarted:\n{}",
+            read(&dir.join("supervisor.log"))
+        );
+        let at_kill = obs.poll();
+        let after = obs.until(Duration::from_secs(20), |s| {
+            s.predictions >= at_kill.predictions + 100
+        });
+        assert!(
+            after.predictions >= at_kill.predictions + 100,
+            "flow did not resume after kill -9 of {stage}: {at_kill:?} -> {after:?}\n{}",
+            read(&dir.join("logs").join(format!("{}.log", &stage[4..])))
+        );
+    }
+    stop_and_check_clean(sup, &prefix, Some(obs), &dir);
+}
+
+#[test]
+fn main_job_prints_a_summary_with_predictions_and_assists() {
+    let dir = temp_dir("mainjob");
+    let prefix = unique_prefix();
+    let out = dir.join("out");
+    let o = out.display().to_string();
+    let mut exo = Proc::spawn(
+        "exo",
+        &["--duration", "15", "--out", &o, "--prefix", &prefix],
+        &prefix,
+        &dir.join("exo.log"),
+    );
+    let status = exo.wait_timeout(Duration::from_secs(60));
+    let log = read(&dir.join("exo.log"));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "exo failed: {status:?}\n{log}"
+    );
+    assert!(log.contains("== exo summary"), "{log}");
+    let summary: serde_json::Value =
+        serde_json::from_str(&read(&out.join("summary.json"))).expect("summary.json");
+    let counts = &summary["counts"];
+    assert!(counts["frames"].as_u64().unwrap() > 1000, "{summary}");
+    assert!(counts["predictions"].as_u64().unwrap() > 1000, "{summary}");
+    assert!(counts["commands"].as_u64().unwrap() > 0, "{summary}");
+    assert!(summary["force"]["mae_n"].as_f64().is_some(), "{summary}");
+    assert!(processes_on_bus(&prefix).is_empty());
+    let files: Vec<_> = bus_files(&prefix)
+        .into_iter()
+        .filter(|p| !is_persistent(p))
+        .collect();
+    assert!(files.is_empty(), "left behind: {files:?}");
+    remove_bus_files(&prefix);
+}
+
+#[test]
+fn ctrl_c_to_the_main_job_stops_everything() {
+    let dir = temp_dir("ctrlc");
+    let prefix = unique_prefix();
+    let out = dir.join("out").display().to_string();
+    let mut exo = Proc::spawn(
+        "exo",
+        &["--out", &out, "--prefix", &prefix, "--quiet"],
+        &prefix,
+        &dir.join("exo.log"),
+    );
+    // Wait until the services run, then Ctrl-C.
+    let up = eventually(Duration::from_secs(30), || {
+        (processes_on_bus(&prefix).len() >= 5).then_some(())
+    });
+    assert!(
+        up.is_some(),
+        "pipeline did not start:\n{}",
+        read(&dir.join("exo.log"))
+    );
+    std::thread::sleep(Duration::from_secs(2));
+    exo.signal(libc::SIGINT);
+    let status = exo.wait_timeout(Duration::from_secs(30));
+    let log = read(&dir.join("exo.log"));
+    assert!(status.is_some_and(|s| s.success()), "{status:?}\n{log}");
+    assert!(log.contains("== exo summary"), "{log}");
+    let gone = eventually(Duration::from_secs(5), || {
+        processes_on_bus(&prefix).is_empty().then_some(())
+    });
+    assert!(
+        gone.is_some(),
+        "left running: {:?}",
+        processes_on_bus(&prefix)
+    );
+    let files: Vec<_> = bus_files(&prefix)
+        .into_iter()
+        .filter(|p| !is_persistent(p))
+        .collect();
+    assert!(files.is_empty(), "left behind: {files:?}");
+    remove_bus_files(&prefix);
+}

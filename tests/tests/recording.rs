@@ -1,0 +1,153 @@
+//! A live run recorded, exported to the dataset format, and replayed through a live resampler
+//! gives the same frames.
+
+use std::time::Duration;
+
+use exo_resample::{Config, merge_by_receipt, resample_offline};
+use exo_shared::recording::read_session;
+use exo_tests::*;
+
+fn pipeline(dir: &std::path::Path, prefix: &str, acquire_args: &[&str]) -> std::path::PathBuf {
+    let args = acquire_args
+        .iter()
+        .map(|a| format!("{a:?}"))
+        .collect::<Vec<_>>()
+        .join(", ");
+    let text = format!(
+        r#"
+[bus]
+prefix = "{prefix}"
+[supervisor]
+log_dir = "logs"
+ready_timeout_ms = 15000
+[[service]]
+name = "resample"
+command = "{}"
+[[service]]
+name = "acquire"
+command = "{}"
+args = [{args}]
+restart = "never"
+"#,
+        bin("exo-resample").display(),
+        bin("exo-acquire").display()
+    );
+    let p = dir.join(format!("{prefix}pipeline.toml"));
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+fn record(
+    dir: &std::path::Path,
+    prefix: &str,
+    session: &std::path::Path,
+    acquire_args: &[&str],
+    secs: &str,
+) {
+    // the recorder first, so it sees the first sample
+    let s = session.display().to_string();
+    let mut rec = Proc::spawn(
+        "exo-record",
+        &["record", "--out", &s, "--duration", secs],
+        prefix,
+        &dir.join(format!("{prefix}record.log")),
+    );
+    std::thread::sleep(Duration::from_millis(300));
+    let p = pipeline(dir, prefix, acquire_args).display().to_string();
+    let mut sup = Proc::spawn(
+        "exo-supervisor",
+        &["--pipeline", &p],
+        prefix,
+        &dir.join(format!("{prefix}supervisor.log")),
+    );
+    let st = rec.wait_timeout(Duration::from_secs(60));
+    assert!(
+        st.is_some_and(|s| s.success()),
+        "recorder: {st:?}\n{}",
+        read(&dir.join(format!("{prefix}record.log")))
+    );
+    sup.signal(libc::SIGINT);
+    assert!(
+        sup.wait_timeout(Duration::from_secs(20))
+            .is_some_and(|s| s.success())
+    );
+    assert!(
+        eventually(Duration::from_secs(5), || processes_on_bus(prefix)
+            .is_empty()
+            .then_some(()))
+        .is_some()
+    );
+    remove_bus_files(prefix);
+}
+
+#[test]
+fn recorded_run_exports_to_a_dataset_and_replays_to_the_same_frames() {
+    let dir = temp_dir("record");
+    let live = dir.join("live");
+    let prefix = unique_prefix();
+    record(&dir, &prefix, &live, &["--source", "sim"], "8");
+    let s1 = read_session(&live).unwrap();
+    assert!(s1.imu.len() > 8000, "imu samples {}", s1.imu.len());
+    assert!(s1.plantar.len() > 1500);
+    assert!(s1.frames.len() > 500);
+
+    // export: a dataset the trainer's reader accepts
+    let ds = dir.join("dataset");
+    let out = std::process::Command::new(bin("exo-record"))
+        .args([
+            "export",
+            "--session",
+            live.to_str().unwrap(),
+            "--out",
+            ds.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let d = exo_shared::dataset::read_dataset(&ds).unwrap();
+    let t = &d.subjects[0].trials[0];
+    assert_eq!(t.sites, vec!["shank_left", "shank_right"]);
+    assert_eq!(t.force_mask, 0b111 | (0b111 << exo_shared::MAX_CELLS));
+    assert!(t.len() > 500, "rows {}", t.len());
+
+    // replay the recording into a live resampler and record what comes out
+    let replayed = dir.join("replayed");
+    let prefix2 = unique_prefix();
+    let sess = live.display().to_string();
+    record(
+        &dir,
+        &prefix2,
+        &replayed,
+        &["--source", "recording", "--session", &sess],
+        "10",
+    );
+    let s2 = read_session(&replayed).unwrap();
+    assert_eq!(s2.imu.len(), s1.imu.len(), "every raw sample replayed");
+
+    // offline resampling of the original raw streams = the frames of the replay
+    let offline = resample_offline(Config::default(), merge_by_receipt(&s1.imu, &s1.plantar));
+    assert!(!s2.frames.is_empty());
+    let shift = s2.frames[0].index as i64 - offline[0].index as i64;
+    let mut same = 0;
+    let mut compared = 0;
+    for f in &s2.frames {
+        let k = f.index as i64 - shift;
+        if let Some(o) = offline.iter().find(|o| o.index as i64 == k) {
+            compared += 1;
+            if o.imu == f.imu && o.force == f.force && o.force_valid == f.force_valid {
+                same += 1;
+            }
+        }
+    }
+    assert!(compared > 500, "compared {compared}");
+    // frames emitted by the deadline (a stream late on the host clock) may differ; all others
+    // are identical
+    assert!(
+        same * 100 >= compared * 99,
+        "{same} of {compared} frames identical"
+    );
+}
