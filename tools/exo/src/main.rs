@@ -76,9 +76,10 @@ fn run(args: Args) -> anyhow::Result<()> {
     let shutdown = Shutdown::install().context("installing signal handlers")?;
     let mut pipeline = match &args.pipeline {
         Some(p) => Pipeline::from_file(p)?,
+        // The built-in pipeline's services run in the current directory.
         None => Pipeline::from_str(
             DEFAULT_PIPELINE,
-            "built-in pipeline (tools/exo/pipeline.toml)",
+            std::env::current_dir()?.join("built-in-pipeline.toml"),
         )?,
     };
     std::fs::create_dir_all(&args.out)
