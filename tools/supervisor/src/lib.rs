@@ -15,6 +15,10 @@
 //! * **stop** – in reverse start order: SIGTERM to the service's process group, `stop_grace_ms`
 //!   to exit, then SIGKILL; reap; clean dead nodes. Dropping a [`Supervisor`] does the same.
 //!
+//! * **tune** – per service, optionally: SCHED_FIFO priority, CPU affinity and the memory-lock
+//!   limit, applied between fork and exec ([`tuning`]); a knob the kernel refuses is reported
+//!   ([`SupervisorEvent::TuningNotApplied`]) and the service runs without it.
+//!
 //! Children run in their own process groups, so a terminal Ctrl-C reaches only the
 //! supervisor, which then stops them in its order; and they get `PR_SET_PDEATHSIG = SIGTERM`,
 //! so a SIGKILLed supervisor leaves no orphans. Linux delivers that signal when the spawning
@@ -45,6 +49,7 @@ pub mod pipeline;
 pub mod process;
 pub mod restart;
 pub mod supervisor;
+pub mod tuning;
 
 pub use error::{Location, PipelineError, SupervisorError};
 pub use nodes::{NodeSweep, clean_dead_nodes};
@@ -53,6 +58,7 @@ pub use process::StopHow;
 pub use supervisor::{
     ServiceState, ServiceStatus, StopReport, StoppedService, Supervisor, SupervisorEvent,
 };
+pub use tuning::{Knob, Tuning, TuningFailure};
 
 /// One line summarising every service, e.g. `actuate running pid 12 | predict backoff in 0.4 s
 /// (2 restarts)`.

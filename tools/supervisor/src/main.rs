@@ -129,13 +129,14 @@ fn check(pipeline: &Pipeline) -> Result<()> {
     for s in &pipeline.services {
         match exo_supervisor::process::resolve_command(s, &pipeline.base_dir) {
             Ok(p) => println!(
-                "  {:<12} {} {:?} (restart {:?}, ready {}, cwd {})",
+                "  {:<12} {} {:?} (restart {:?}, ready {}, cwd {}, tuning {})",
                 s.name,
                 p.display(),
                 s.args,
                 s.restart,
                 s.ready,
-                s.cwd.display()
+                s.cwd.display(),
+                s.tuning.describe()
             ),
             Err(e) => {
                 missing += 1;

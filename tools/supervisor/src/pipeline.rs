@@ -19,6 +19,9 @@
 //! max_restarts = 5
 //! restart_window_s = 60
 //! ready = true
+//! realtime_priority = 50     # optional: SCHED_FIFO 1..=99 (see `crate::tuning`)
+//! cpu_affinity = [1]         # optional: pin to these CPUs
+//! lock_memory = false        # optional: lift RLIMIT_MEMLOCK, ask the service to mlockall
 //! ```
 //!
 //! Relative paths (`log_dir`, `cwd`, a `command` containing a `/`) are relative to the file's
@@ -37,9 +40,14 @@ use serde::Deserialize;
 use toml::Spanned;
 
 use crate::error::{Location, PipelineError};
+use crate::tuning::{self, Tuning};
 
 /// Environment variables the supervisor sets itself; a service may not override them.
-pub const RESERVED_ENV: &[&str] = &[exo_shared::ready::READY_FD_ENV, exo_shared::bus::PREFIX_ENV];
+pub const RESERVED_ENV: &[&str] = &[
+    exo_shared::ready::READY_FD_ENV,
+    exo_shared::bus::PREFIX_ENV,
+    tuning::LOCK_MEMORY_ENV,
+];
 
 /// When a service that exited is started again (dora's vocabulary).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
@@ -85,6 +93,9 @@ pub struct ServiceSpec {
     pub restart_window: Duration,
     /// Wait for the readiness handshake before starting the next service.
     pub ready: bool,
+    /// Real-time knobs applied between fork and exec (`realtime_priority`, `cpu_affinity`,
+    /// `lock_memory`).
+    pub tuning: Tuning,
 }
 
 /// A validated pipeline.
@@ -165,6 +176,9 @@ struct RawService {
     max_restarts: Option<u32>,
     restart_window_s: Option<Spanned<u64>>,
     ready: Option<bool>,
+    realtime_priority: Option<Spanned<u64>>,
+    cpu_affinity: Option<Spanned<Vec<Spanned<u64>>>>,
+    lock_memory: Option<bool>,
 }
 
 // ---- validation shared by parsing and `Pipeline::validate` --------------------------------
@@ -283,6 +297,60 @@ fn check_prefix(
     exo_shared::bus::config_for(prefix)
         .map(|_| ())
         .map_err(|e| ctx.invalid(span, field, e.to_string()))
+}
+
+/// Checks the knobs: `priority` and the CPUs with their spans (when parsing).
+fn check_tuning(
+    ctx: &Ctx,
+    i: usize,
+    priority: Option<(u64, Option<Range<usize>>)>,
+    cpus: Option<(&[(u64, Option<Range<usize>>)], Option<Range<usize>>)>,
+) -> Result<(), PipelineError> {
+    if let Some((p, span)) = priority
+        && !(1..=tuning::MAX_RT_PRIORITY).contains(&p)
+    {
+        return Err(ctx.invalid(
+            span,
+            format!("service[{i}].realtime_priority"),
+            format!(
+                "{p} is out of range: expected a SCHED_FIFO priority 1..={} (leave the field \
+                 out for the normal scheduler)",
+                tuning::MAX_RT_PRIORITY
+            ),
+        ));
+    }
+    if let Some((list, span)) = cpus {
+        let field = format!("service[{i}].cpu_affinity");
+        if list.is_empty() {
+            return Err(ctx.invalid(
+                span,
+                field,
+                "the CPU list is empty: name at least one CPU, or leave the field out to run \
+                 on any CPU"
+                    .into(),
+            ));
+        }
+        for (j, (c, cspan)) in list.iter().enumerate() {
+            if *c >= tuning::MAX_CPUS {
+                return Err(ctx.invalid(
+                    cspan.clone(),
+                    format!("{field}[{j}]"),
+                    format!(
+                        "CPU {c} is out of range: expected 0..={}",
+                        tuning::MAX_CPUS - 1
+                    ),
+                ));
+            }
+            if let Some(k) = list[..j].iter().position(|(d, _)| d == c) {
+                return Err(ctx.invalid(
+                    cspan.clone(),
+                    format!("{field}[{j}]"),
+                    format!("CPU {c} is listed twice (also cpu_affinity[{k}])"),
+                ));
+            }
+        }
+    }
+    Ok(())
 }
 
 fn resolve(base: &Path, p: &str) -> PathBuf {
@@ -487,6 +555,32 @@ impl Pipeline {
                 MAX_WINDOW_S,
                 "s",
             )?;
+            let cpus: Option<(Vec<(u64, Option<Range<usize>>)>, Option<Range<usize>>)> =
+                s.cpu_affinity.as_ref().map(|l| {
+                    (
+                        l.get_ref()
+                            .iter()
+                            .map(|c| (*c.get_ref(), Some(c.span())))
+                            .collect(),
+                        Some(l.span()),
+                    )
+                });
+            check_tuning(
+                &ctx,
+                i,
+                s.realtime_priority
+                    .as_ref()
+                    .map(|p| (*p.get_ref(), Some(p.span()))),
+                cpus.as_ref().map(|(l, sp)| (l.as_slice(), sp.clone())),
+            )?;
+            let tuning = Tuning {
+                // In 1..=99 (checked above).
+                realtime_priority: s.realtime_priority.map(|p| p.into_inner() as u8),
+                cpu_affinity: cpus
+                    .map(|(l, _)| l.into_iter().map(|(c, _)| c as usize).collect())
+                    .unwrap_or_default(),
+                lock_memory: s.lock_memory.unwrap_or(false),
+            };
             services.push(ServiceSpec {
                 name: s.name.into_inner(),
                 command: s.command.into_inner(),
@@ -499,6 +593,7 @@ impl Pipeline {
                 max_restarts: s.max_restarts.unwrap_or(DEFAULT_MAX_RESTARTS),
                 restart_window: Duration::from_secs(window),
                 ready: s.ready.unwrap_or(true),
+                tuning,
             });
         }
 
@@ -592,6 +687,19 @@ impl Pipeline {
                 1,
                 MAX_WINDOW_S,
                 "s",
+            )?;
+            let cpus: Vec<(u64, Option<Range<usize>>)> = s
+                .tuning
+                .cpu_affinity
+                .iter()
+                .map(|&c| (c as u64, None))
+                .collect();
+            check_tuning(
+                &ctx,
+                i,
+                s.tuning.realtime_priority.map(|p| (u64::from(p), None)),
+                // An empty list in code means "no pinning", not an error.
+                (!cpus.is_empty()).then_some((cpus.as_slice(), None)),
             )?;
         }
         Ok(())

@@ -16,6 +16,10 @@
 //!   supervisor keeps its own descriptor 3 occupied (see [`reserve_ready_fd`]) so that the
 //!   pipe `std` uses to report exec failures can never be 3 in the child.
 //!
+//! * gets the real-time knobs of its `tuning` (SCHED_FIFO, CPU affinity, RLIMIT_MEMLOCK) applied
+//!   last before exec; refused ones are read back as [`crate::tuning::TuningFailure`]s
+//!   ([`Proc::tuning_failures`]).
+//!
 //! Exits are detected with `waitid(WNOWAIT)` first: while the exited leader is an unreaped
 //! zombie its process-group id cannot be reused, so leftovers of the group can be SIGKILLed
 //! safely before the leader is reaped.
@@ -32,6 +36,7 @@ use exo_shared::clock;
 
 use crate::error::SupervisorError;
 use crate::pipeline::ServiceSpec;
+use crate::tuning::{self, TuningFailure};
 
 /// Longest readiness line accepted.
 const READY_LINE_MAX: usize = 256;
@@ -123,7 +128,7 @@ fn os_err<'a>(
 
 /// Moves `fd` to a number >= 3 (close-on-exec) if it is a standard descriptor, so the child's
 /// stdio setup cannot clobber it (only possible when the supervisor runs with closed stdio).
-fn above_stdio(fd: OwnedFd) -> io::Result<OwnedFd> {
+pub(crate) fn above_stdio(fd: OwnedFd) -> io::Result<OwnedFd> {
     if fd.as_raw_fd() >= 3 {
         return Ok(fd);
     }
@@ -186,6 +191,7 @@ pub struct Proc {
     start_no: u32,
     ready: Option<OwnedFd>,
     ready_buf: Vec<u8>,
+    tuning_failures: Vec<TuningFailure>,
 }
 
 /// What [`spawn`] needs.
@@ -271,6 +277,17 @@ pub fn spawn(req: &SpawnRequest) -> Result<Proc, SupervisorError> {
     if ready_w.is_some() {
         cmd.env(exo_shared::ready::READY_FD_ENV, READY_FD.to_string());
     }
+    if spec.tuning.lock_memory {
+        cmd.env(tuning::LOCK_MEMORY_ENV, "1");
+    } else {
+        cmd.env_remove(tuning::LOCK_MEMORY_ENV);
+    }
+    let (tune, tune_report) = match tuning::prepare(&spec.tuning)
+        .map_err(os_err(name, "preparing the tuning knobs"))?
+    {
+        Some((p, r)) => (Some(p), Some(r)),
+        None => (None, None),
+    };
 
     // Everything the child needs between fork and exec is prepared here: no allocation there.
     let head = format!("=== start #{} pid ", req.start_no).into_bytes();
@@ -279,7 +296,8 @@ pub fn spawn(req: &SpawnRequest) -> Result<Proc, SupervisorError> {
     // SAFETY: getpid is always safe.
     let parent = unsafe { libc::getpid() };
     // SAFETY: the closure only makes async-signal-safe calls (prctl, getppid, getpid, fcntl,
-    // dup2, write) on data prepared before the fork, and allocates nothing. The log header is
+    // dup2, write, sched_setaffinity, setrlimit, sched_setscheduler) on data prepared before
+    // the fork, and allocates nothing. The log header is
     // written before the dup2, so a log descriptor numbered 3 is still the log then.
     unsafe {
         cmd.pre_exec(move || {
@@ -313,6 +331,10 @@ pub fn spawn(req: &SpawnRequest) -> Result<Proc, SupervisorError> {
                     return Err(io::Error::last_os_error());
                 }
             }
+            // Last, so that nothing above runs at real-time priority.
+            if let Some(t) = &tune {
+                t.apply_in_child();
+            }
             Ok(())
         })
     };
@@ -322,6 +344,8 @@ pub fn spawn(req: &SpawnRequest) -> Result<Proc, SupervisorError> {
         error,
     })?;
     let started_ns = clock::now_ns();
+    // `spawn` returns once the child has exec'd: every refused knob is in the pipe by now.
+    let tuning_failures = tune_report.map(|r| r.collect()).unwrap_or_default();
     // The parent's copies of the write end and the log go now: EOF on the pipe then means the
     // child (and whatever it forked) closed it.
     let ready = pipe.map(|(r, _w)| r);
@@ -332,6 +356,7 @@ pub fn spawn(req: &SpawnRequest) -> Result<Proc, SupervisorError> {
         start_no: req.start_no,
         ready,
         ready_buf: Vec::new(),
+        tuning_failures,
     })
 }
 
@@ -360,6 +385,11 @@ impl Proc {
     /// 1-based start number.
     pub fn start_no(&self) -> u32 {
         self.start_no
+    }
+
+    /// The tuning knobs the kernel refused for this start (the child runs without them).
+    pub fn tuning_failures(&self) -> &[TuningFailure] {
+        &self.tuning_failures
     }
 
     /// Whether it is still waiting for the readiness line.

@@ -112,6 +112,7 @@ mod tests {
             max_restarts,
             restart_window: Duration::from_secs(window_s),
             ready: true,
+            tuning: Default::default(),
         }
     }
 

@@ -13,6 +13,7 @@ use crate::nodes::{NodeSweep, clean_dead_nodes};
 use crate::pipeline::{Pipeline, ServiceSpec};
 use crate::process::{self, Proc, ReadyCheck, SpawnRequest, StopHow};
 use crate::restart::{Decision, RestartTracker};
+use crate::tuning::{self, Knob, Tuning, TuningFailure};
 
 /// Lines of a service's log shown in readiness errors.
 const LOG_TAIL_LINES: usize = 20;
@@ -147,6 +148,16 @@ pub enum SupervisorEvent {
     RestartFailed { service: String, error: String },
     /// Dead iceoryx2 nodes were removed from the bus.
     NodesCleaned { removed: u32, failed: u32 },
+    /// A tuning knob of the pipeline file did not take effect for this start (the kernel
+    /// refused it, or the service did not lock its memory); the service runs without it.
+    TuningNotApplied {
+        service: String,
+        pid: u32,
+        /// The pipeline-file field (`realtime_priority`, `cpu_affinity`, `lock_memory`).
+        knob: &'static str,
+        /// What failed, with the errno.
+        detail: String,
+    },
 }
 
 impl SupervisorEvent {
@@ -159,7 +170,8 @@ impl SupervisorEvent {
             | Self::RestartScheduled { service, .. }
             | Self::Restarted { service, .. }
             | Self::GaveUp { service, .. }
-            | Self::RestartFailed { service, .. } => Some(service),
+            | Self::RestartFailed { service, .. }
+            | Self::TuningNotApplied { service, .. } => Some(service),
             Self::NodesCleaned { .. } => None,
         }
     }
@@ -227,6 +239,12 @@ impl fmt::Display for SupervisorEvent {
             Self::RestartFailed { service, error } => {
                 write!(f, "{service}: restart failed: {error}")
             }
+            Self::TuningNotApplied {
+                service,
+                pid,
+                knob: _,
+                detail,
+            } => write!(f, "{service}: pid {pid}: {detail}; running without it"),
             Self::NodesCleaned { removed, failed } => write!(
                 f,
                 "bus: removed {removed} dead iceoryx2 node(s){}",
@@ -574,8 +592,13 @@ impl Supervisor {
         }
     }
 
-    /// Spawns slot `i`; it ends `Starting` (handshake) or `Running`.
-    fn spawn_slot(&mut self, i: usize) -> Result<u32, SupervisorError> {
+    /// Spawns slot `i`; it ends `Starting` (handshake) or `Running`. Knobs the kernel refused
+    /// are logged and added to `events`.
+    fn spawn_slot(
+        &mut self,
+        i: usize,
+        events: &mut Vec<SupervisorEvent>,
+    ) -> Result<u32, SupervisorError> {
         let prefix = &self.pipeline.bus_prefix;
         let timeout = self.pipeline.ready_timeout;
         let slot = &mut self.slots[i];
@@ -596,6 +619,23 @@ impl Supervisor {
             Phase::Running
         };
         tracing::info!(service = %slot.spec.name, pid, start = slot.starts, "spawned {}", slot.program.display());
+        if !slot.spec.tuning.is_default() {
+            tracing::debug!(service = %slot.spec.name, pid, "tuning: {}", slot.spec.tuning.describe());
+        }
+        for f in proc.tuning_failures() {
+            let detail = tuning_detail(&slot.spec.tuning, f);
+            tracing::warn!(service = %slot.spec.name, pid, "{detail}; started without it");
+            process::log_line(
+                &slot.log,
+                &format!("=== tuning #{} pid {pid}: {detail} ===", slot.starts),
+            );
+            events.push(SupervisorEvent::TuningNotApplied {
+                service: slot.spec.name.clone(),
+                pid,
+                knob: f.knob.field(),
+                detail,
+            });
+        }
         slot.proc = Some(proc);
         Ok(pid)
     }
@@ -603,7 +643,10 @@ impl Supervisor {
     /// Spawns slot `i` and waits until it is ready, keeping the other services watched.
     /// On failure the slot is left `Failed` without a process.
     fn start_blocking(&mut self, i: usize, shutdown: &Shutdown) -> Result<(), SupervisorError> {
-        let pid = match self.spawn_slot(i) {
+        let mut spawned = Vec::new();
+        let r = self.spawn_slot(i, &mut spawned);
+        self.pending.extend(spawned);
+        let pid = match r {
             Ok(pid) => pid,
             Err(e) => {
                 self.slots[i].phase = Phase::Failed;
@@ -647,6 +690,8 @@ impl Supervisor {
                     pid,
                     after,
                 });
+                self.pending
+                    .extend(check_locked(&self.slots[i].spec, &self.slots[i].log, pid));
                 return Ok(());
             }
             if !waiting {
@@ -739,6 +784,7 @@ impl Supervisor {
                         pid,
                         after,
                     });
+                    events.extend(check_locked(&slot.spec, &slot.log, pid));
                 }
                 if let Some(status) = proc.try_reap().map_err(os("waiting for the process"))? {
                     self.on_exit(i, status, events);
@@ -775,7 +821,7 @@ impl Supervisor {
                     events.extend(self.sweep_nodes());
                 }
                 let restarts = self.slots[i].tracker.total();
-                match self.spawn_slot(i) {
+                match self.spawn_slot(i, events) {
                     Ok(pid) => events.push(SupervisorEvent::Restarted {
                         service: self.slots[i].spec.name.clone(),
                         pid,
@@ -878,6 +924,44 @@ impl Supervisor {
             }
         }
     }
+}
+
+/// The message of a refused knob, with its value.
+fn tuning_detail(t: &Tuning, f: &TuningFailure) -> String {
+    let value = match f.knob {
+        Knob::RealtimePriority => t.realtime_priority.map_or("?".into(), |p| p.to_string()),
+        Knob::CpuAffinity => format!("{:?}", t.cpu_affinity),
+        Knob::LockMemory => t.lock_memory.to_string(),
+    };
+    format!(
+        "{} = {value} not applied: {} failed with {} ({})",
+        f.knob.field(),
+        f.knob.call(),
+        tuning::errno_name(f.errno),
+        std::io::Error::from_raw_os_error(f.errno)
+    )
+}
+
+/// With `lock_memory`, once the service is ready: a warning when it locked nothing (memory
+/// locks do not survive exec, so only the service itself can lock its memory).
+fn check_locked(spec: &ServiceSpec, log: &std::path::Path, pid: u32) -> Option<SupervisorEvent> {
+    if !spec.tuning.lock_memory || tuning::locked_kb(pid) != Some(0) {
+        return None;
+    }
+    let detail = format!(
+        "lock_memory = true not in effect: VmLck is 0 kB after the readiness line. Memory locks \
+         do not survive execve(2), so the service itself must call mlockall(MCL_CURRENT | \
+         MCL_FUTURE) when {}=1 (RLIMIT_MEMLOCK was lifted for it)",
+        tuning::LOCK_MEMORY_ENV
+    );
+    tracing::warn!(service = %spec.name, pid, "{detail}");
+    process::log_line(log, &format!("=== tuning pid {pid}: {detail} ==="));
+    Some(SupervisorEvent::TuningNotApplied {
+        service: spec.name.clone(),
+        pid,
+        knob: Knob::LockMemory.field(),
+        detail,
+    })
 }
 
 impl fmt::Debug for Supervisor {

@@ -110,8 +110,10 @@ fn events_of(list: &[(i64, u32)], bit: u32) -> Vec<i64> {
         .collect()
 }
 
-/// Greedy nearest matching of predicted to measured times.
-fn match_events(
+/// Greedy nearest matching of predicted to measured times: each measured time in order takes
+/// the nearest unused predicted time within ±[`MATCH_FRAMES`] (`on_match(measured, predicted)`).
+/// Returns (measured without a match, predicted left unused).
+pub fn match_events(
     measured: &[i64],
     predicted: &[i64],
     mut on_match: impl FnMut(i64, i64),
