@@ -134,9 +134,16 @@ fn recorded_run_exports_to_a_dataset_and_replays_to_the_same_frames() {
     let shift = s2.frames[0].index as i64 - offline[0].index as i64;
     let mut same = 0;
     let mut compared = 0;
+    let mut by_deadline = 0;
     for f in &s2.frames {
+        // A frame the live resampler emitted by its deadline (a stream late on the host clock,
+        // e.g. the machine stalled) holds values instead of interpolating: not comparable.
+        if f.trigger_sensor == u32::MAX {
+            by_deadline += 1;
+            continue;
+        }
         let k = f.index as i64 - shift;
-        if let Some(o) = offline.iter().find(|o| o.index as i64 == k) {
+        if let Some(o) = offline.iter().find(|o| o.index as i64 == k && o.trigger_sensor != u32::MAX) {
             compared += 1;
             if o.imu == f.imu && o.force == f.force && o.force_valid == f.force_valid {
                 same += 1;
@@ -144,10 +151,6 @@ fn recorded_run_exports_to_a_dataset_and_replays_to_the_same_frames() {
         }
     }
     assert!(compared > 500, "compared {compared}");
-    // frames emitted by the deadline (a stream late on the host clock) may differ; all others
-    // are identical
-    assert!(
-        same * 100 >= compared * 99,
-        "{same} of {compared} frames identical"
-    );
+    assert!(by_deadline * 4 < s2.frames.len(), "{by_deadline} of {} frames by deadline", s2.frames.len());
+    assert_eq!(same, compared, "{same} of {compared} complete frames identical");
 }

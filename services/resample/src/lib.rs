@@ -57,6 +57,8 @@ pub struct Stats {
     pub frames: u64,
     /// Frames with at least one IMU held across a gap.
     pub gap_frames: u64,
+    /// Jumps of the grid over a silence longer than the stream timeout.
+    pub resyncs: u64,
 }
 
 #[derive(Clone, Copy)]
@@ -151,6 +153,11 @@ impl<const N: usize> Stream<N> {
     /// Whether the stream has spoken within `timeout` before `t`.
     fn active(&self, t: u64, timeout: u64) -> bool {
         self.last().is_some_and(|p| p.t + timeout >= t)
+    }
+
+    /// Time of the last point at or before `t`.
+    fn before_or_at(&self, t: u64) -> Option<u64> {
+        (0..self.len).map(|i| self.get(i).t).take_while(|&pt| pt <= t).last()
     }
 
     /// The first point at or after `t`.
@@ -317,10 +324,31 @@ impl Resampler {
                 None => return false,
             }
         }
-        let k = self.next_index.unwrap();
-        let t = k * FRAME_PERIOD_NS;
         let timeout = self.cfg.stream_timeout_ns;
-        // Ready when every stream in use has a sample at or after t.
+        let mut k = self.next_index.unwrap();
+        let mut t = k * FRAME_PERIOD_NS;
+        // After a silence longer than the stream timeout (the source stopped, then came back)
+        // the grid jumps to the new data instead of filling the silence with held values.
+        let resumed = self
+            .imu
+            .iter()
+            .filter_map(|s| s.after(t).map(|p| (p.t, s.before_or_at(t))))
+            .all(|(t_after, before)| t_after > t && t_after - before.unwrap_or(t) > timeout);
+        if resumed && self.imu.iter().all(|s| s.covers(t)) {
+            let t_new = self
+                .imu
+                .iter()
+                .filter_map(|s| s.after(t).map(|p| p.t))
+                .max()
+                .unwrap_or(t);
+            k = t_new.div_ceil(FRAME_PERIOD_NS);
+            t = k * FRAME_PERIOD_NS;
+            self.next_index = Some(k);
+            self.stats.resyncs += 1;
+        }
+        // Complete when an IMU has data at or after t and every stream in use (one that has
+        // spoken within the stream timeout) does too. A stream that stopped does not hold the
+        // frames up, but frames are never "complete" without IMU data.
         let mut complete = true;
         let mut any_data = false;
         for s in &self.imu {
@@ -335,6 +363,7 @@ impl Resampler {
                 complete = false;
             }
         }
+        complete &= any_data;
         let overdue = now_ns >= t + self.cfg.max_wait_ns;
         if !(complete || overdue) {
             return false;
@@ -659,6 +688,47 @@ mod tests {
         let f = frames.iter().find(|f| f.t_frame_ns == 50 * MS).unwrap();
         assert_eq!(f.imu_valid, 0b11, "a 10 ms hole is interpolated");
         assert!((f.imu[0][0] - 50.0).abs() < 1e-3);
+    }
+
+    /// Regression: once the grid passed the stream timeout after the last sample, every stream
+    /// counted as absent, the frame as complete, and the resampler emitted held frames in a
+    /// tight loop, far into the future.
+    #[test]
+    fn frames_stop_when_the_source_stops_and_jump_when_it_resumes() {
+        let cfg = Config::default();
+        let mut r = Resampler::new(cfg);
+        let mut out = Frame::zeroed();
+        let feed = |r: &mut Resampler, from: u64, to: u64| {
+            for n in from..to {
+                let t = n * MS;
+                r.push_imu(&imu(0, n, t, t, 1.0));
+                r.push_imu(&imu(1, n, t, t, 1.0));
+            }
+        };
+        feed(&mut r, 0, 500);
+        let mut n = 0;
+        while r.poll(510 * MS, &mut out) {
+            n += 1;
+        }
+        assert_eq!(n, 50, "frames up to the last sample");
+        // The source stopped: however late the host clock, at most the stream timeout's worth
+        // of held frames comes out, then nothing.
+        let mut held = 0;
+        while r.poll(100_000 * MS, &mut out) {
+            held += 1;
+            assert!(held < 200, "frames keep coming after the source stopped");
+        }
+        assert!(held <= 100, "{held}");
+        // The source resumes 60 s later: the grid jumps to it.
+        feed(&mut r, 60_000, 60_100);
+        let mut resumed = vec![];
+        while r.poll(60_200 * MS, &mut out) {
+            resumed.push(out.index);
+        }
+        assert_eq!(r.stats().resyncs, 1);
+        assert_eq!(resumed.first(), Some(&6000));
+        // 10 frames of data, then at most max_wait of held frames
+        assert!(resumed.len() <= 15, "{resumed:?}");
     }
 
     #[test]

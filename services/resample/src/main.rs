@@ -69,7 +69,10 @@ fn run(args: Args) -> anyhow::Result<()> {
             tracing::warn!("a sample publisher died; waiting for its restart");
         }
         let now = clock::now_ns();
-        while r.poll(now, &mut out) {
+        // At most a few seconds of frames per wake-up, so a stop request is always seen.
+        let mut burst = 0;
+        while burst < 512 && r.poll(now, &mut out) {
+            burst += 1;
             tracing::trace!(index = out.index, "frame");
             frames.send_stamped(out, |f, t| f.t_pub_ns = t)?;
         }
