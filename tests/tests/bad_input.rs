@@ -84,7 +84,10 @@ fn bad_pipeline_files_are_clear_errors() {
         text.contains("pipeline.toml") && text.contains("restart"),
         "{text}"
     );
-    assert!(text.contains("pipeline.toml:4:"), "the error gives the line: {text}");
+    assert!(
+        text.contains("pipeline.toml:4:"),
+        "the error gives the line: {text}"
+    );
 
     std::fs::write(
         &p,

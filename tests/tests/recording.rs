@@ -114,6 +114,43 @@ fn recorded_run_exports_to_a_dataset_and_replays_to_the_same_frames() {
     assert_eq!(t.force_mask, 0b111 | (0b111 << exo_shared::MAX_CELLS));
     assert!(t.len() > 500, "rows {}", t.len());
 
+    // cut into trials, the trainer takes it
+    let ds3 = dir.join("dataset3");
+    let out = std::process::Command::new(bin("exo-record"))
+        .args([
+            "export",
+            "--session",
+            live.to_str().unwrap(),
+            "--out",
+            ds3.to_str().unwrap(),
+        ])
+        .args(["--trial-seconds", "2.5"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let model = dir.join("model.safetensors");
+    let out = std::process::Command::new(bin("exo-train"))
+        .args([
+            "--data",
+            ds3.to_str().unwrap(),
+            "--out",
+            model.to_str().unwrap(),
+        ])
+        .args(["--epochs", "1", "--split", "pooled"])
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "the trainer refused the exported dataset: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(model.exists());
+
     // replay the recording into a live resampler and record what comes out
     let replayed = dir.join("replayed");
     let prefix2 = unique_prefix();
@@ -143,7 +180,10 @@ fn recorded_run_exports_to_a_dataset_and_replays_to_the_same_frames() {
             continue;
         }
         let k = f.index as i64 - shift;
-        if let Some(o) = offline.iter().find(|o| o.index as i64 == k && o.trigger_sensor != u32::MAX) {
+        if let Some(o) = offline
+            .iter()
+            .find(|o| o.index as i64 == k && o.trigger_sensor != u32::MAX)
+        {
             compared += 1;
             if o.imu == f.imu && o.force == f.force && o.force_valid == f.force_valid {
                 same += 1;
@@ -151,6 +191,13 @@ fn recorded_run_exports_to_a_dataset_and_replays_to_the_same_frames() {
         }
     }
     assert!(compared > 500, "compared {compared}");
-    assert!(by_deadline * 4 < s2.frames.len(), "{by_deadline} of {} frames by deadline", s2.frames.len());
-    assert_eq!(same, compared, "{same} of {compared} complete frames identical");
+    assert!(
+        by_deadline * 4 < s2.frames.len(),
+        "{by_deadline} of {} frames by deadline",
+        s2.frames.len()
+    );
+    assert_eq!(
+        same, compared,
+        "{same} of {compared} complete frames identical"
+    );
 }

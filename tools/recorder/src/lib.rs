@@ -73,13 +73,16 @@ pub struct ExportReport {
     pub path: PathBuf,
 }
 
-/// Resamples a session's raw streams into `<out>/<subject>/<trial>.csv`.
+/// Resamples a session's raw streams into `<out>/<subject>/<trial>.csv`; with `trial_seconds`
+/// the rows are cut into consecutive trials of that length, `<trial>_01.csv`, `<trial>_02.csv`, …
+/// (a last piece shorter than a second is left out).
 pub fn export(
     s: &Session,
     out: &Path,
     subject: &str,
     trial: &str,
-) -> Result<ExportReport, dataset::DatasetError> {
+    trial_seconds: Option<f64>,
+) -> Result<Vec<ExportReport>, dataset::DatasetError> {
     let n_imus = s.meta.sites.len().clamp(1, MAX_IMUS);
     let frames = resample_offline(
         Config {
@@ -88,9 +91,8 @@ pub fn export(
         },
         merge_by_receipt(&s.imu, &s.plantar),
     );
-    let path = out.join(subject).join(format!("{trial}.csv"));
     let invalid = |detail: String| dataset::DatasetError::Invalid {
-        path: path.clone(),
+        path: out.join(subject),
         detail,
     };
     if frames.is_empty() {
@@ -120,26 +122,41 @@ pub fn export(
         .iter()
         .rposition(complete)
         .unwrap_or(frames.len() - 1);
-    let mut t = Trial::new(trial, s.meta.sites[..n_imus].to_vec(), mask, false);
-    let t0 = frames[first].t_frame_ns;
-    let mut held = 0;
-    let mut last_force = frames[first].force;
-    for f in &frames[first..=last] {
-        t.t.push((f.t_frame_ns - t0) as f64 * 1e-9);
-        t.imu.push(f.imu);
-        if complete(f) {
-            last_force = f.force;
-        } else {
-            held += 1;
+    let rows = &frames[first..=last];
+    let per = trial_seconds.map_or(rows.len(), |sec| ((sec * 100.0).round() as usize).max(100));
+    let mut reports = Vec::new();
+    for (i, chunk) in rows.chunks(per).enumerate() {
+        if chunk.len() < 100 && i > 0 {
+            break;
         }
-        t.force.push(last_force);
+        let name = if trial_seconds.is_some() {
+            format!("{trial}_{:02}", i + 1)
+        } else {
+            trial.to_string()
+        };
+        let path = out.join(subject).join(format!("{name}.csv"));
+        let mut t = Trial::new(&name, s.meta.sites[..n_imus].to_vec(), mask, false);
+        let t0 = chunk[0].t_frame_ns;
+        let mut held = 0;
+        let mut last_force = chunk[0].force;
+        for f in chunk {
+            t.t.push((f.t_frame_ns - t0) as f64 * 1e-9);
+            t.imu.push(f.imu);
+            if complete(f) {
+                last_force = f.force;
+            } else {
+                held += 1;
+            }
+            t.force.push(last_force);
+        }
+        dataset::write_trial(&path, &t)?;
+        reports.push(ExportReport {
+            rows: t.len(),
+            trimmed: if i == 0 { frames.len() - rows.len() } else { 0 },
+            held_force_rows: held,
+            force_mask: mask,
+            path,
+        });
     }
-    dataset::write_trial(&path, &t)?;
-    Ok(ExportReport {
-        rows: t.len(),
-        trimmed: frames.len() - t.len(),
-        held_force_rows: held,
-        force_mask: mask,
-        path,
-    })
+    Ok(reports)
 }

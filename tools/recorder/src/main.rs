@@ -54,6 +54,9 @@ enum Cmd {
         subject: String,
         #[arg(long, default_value = "t01")]
         trial: String,
+        /// Cut the session into trials of this many seconds (`<trial>_01`, `<trial>_02`, …).
+        #[arg(long)]
+        trial_seconds: Option<f64>,
     },
 }
 
@@ -146,6 +149,7 @@ fn run(args: Args) -> anyhow::Result<()> {
             out,
             subject,
             trial,
+            trial_seconds,
         } => {
             let s = read_session(&session)
                 .with_context(|| format!("reading the session {}", session.display()))?;
@@ -155,14 +159,18 @@ fn run(args: Args) -> anyhow::Result<()> {
                     s.trailing_bytes
                 );
             }
-            let r = export(&s, &out, &subject, &trial)?;
-            println!(
-                "exported {} rows to {} ({} rows without insole data trimmed, {} rows with force held across insole gaps)",
-                r.rows,
-                r.path.display(),
-                r.trimmed,
-                r.held_force_rows
-            );
+            if trial_seconds.is_some_and(|t| !(t >= 1.0 && t.is_finite())) {
+                anyhow::bail!("--trial-seconds must be at least 1");
+            }
+            for r in export(&s, &out, &subject, &trial, trial_seconds)? {
+                println!(
+                    "exported {} rows to {} ({} rows without insole data trimmed, {} rows with force held across insole gaps)",
+                    r.rows,
+                    r.path.display(),
+                    r.trimmed,
+                    r.held_force_rows
+                );
+            }
             Ok(())
         }
     }
