@@ -280,7 +280,10 @@ pub mod actuator_event {
     pub const DROPPED: u32 = 8;
     /// Board refused a command (`status` is the board's status code).
     pub const NACK: u32 = 9;
-    pub const NAMES: [&str; 10] = [
+    /// A probe-marked prediction reached the actuator, which wrote a (harmless) TIME frame to
+    /// the board at `t_host_ns`: the end of the chain for `latency-probe --active`.
+    pub const PROBE_ECHO: u32 = 10;
+    pub const NAMES: [&str; 11] = [
         "?",
         "sent",
         "acked",
@@ -291,6 +294,7 @@ pub mod actuator_event {
         "resumed",
         "dropped",
         "nack",
+        "probe-echo",
     ];
 }
 
@@ -337,7 +341,18 @@ pub fn type_name_of<T: ZeroCopySend>() -> &'static str {
     unsafe { <T as ZeroCopySend>::type_name() }
 }
 
-/// Compile-time layout checks: size and the offset of the last field. A layout change must
+/// A request of `latency-probe --active`: mark the next raw sample `acquire` publishes with
+/// [`flags::PROBE`], so it can be timed through every stage to the board.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable, ZeroCopySend)]
+#[type_name("exo::ProbeRequest.v1")]
+pub struct ProbeRequest {
+    pub id: u64,
+    /// Host time the probe sent the request.
+    pub t_request_ns: u64,
+}
+
+/// The versioned type name: size and the offset of the last field. A layout change must
 /// update these and bump the `type_name` version.
 macro_rules! layout {
     ($t:ty, size $size:expr, $field:ident at $off:expr) => {
@@ -352,6 +367,7 @@ layout!(Frame, size 200, force at 168);
 layout!(Prediction, size 128, force at 96);
 layout!(AssistCommand, size 72, flags at 68);
 layout!(ActuatorEvent, size 56, _pad at 52);
+layout!(ProbeRequest, size 16, t_request_ns at 8);
 
 #[cfg(test)]
 mod tests {

@@ -64,6 +64,10 @@ pub const COMMANDS: Topic<AssistCommand> = Topic::new("exo/commands", "exo/comma
 pub const ACTUATOR_EVENTS: Topic<ActuatorEvent> =
     Topic::new("exo/actuator-events", "exo/actuator-events", 256, 4, 8);
 
+/// Probe requests of `latency-probe --active` to `acquire` (rare; never on the control path's
+/// critical section: `acquire` only peeks at it between bursts).
+pub const PROBE: Topic<ProbeRequest> = Topic::new("exo/probe", "exo/probe", 16, 2, 4);
+
 /// Event id a publisher notifies with after a send.
 pub const EVENT_DATA: usize = 1;
 /// Event id iceoryx2 emits when a notifier's process died.

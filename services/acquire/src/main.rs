@@ -124,11 +124,21 @@ fn run(args: Args) -> anyhow::Result<()> {
     let plantar = bus.publisher(&topics::PLANTAR)?;
     ready::notify_ready();
     tracing::info!(prefix = bus.prefix(), "acquiring: {name}");
-    let n = publish::run(samples, &imu, &plantar, args.speed, &shutdown, until)?;
+    let mut probe = publish::Probe::new(bus.subscriber(&topics::PROBE)?);
+    let n = publish::run_with_probe(
+        samples,
+        &imu,
+        &plantar,
+        args.speed,
+        &shutdown,
+        until,
+        Some(&mut probe),
+    )?;
     tracing::info!(
         imu = n.imu,
         plantar = n.plantar,
         bursts = n.bursts,
+        probes = probe.marked,
         "acquisition stopped"
     );
     Ok(())

@@ -1,9 +1,43 @@
 //! Paced publishing of raw samples.
 
 use exo_resample::Raw;
-use exo_shared::bus::{BusError, Pub};
-use exo_shared::payload::{ImuSample, PlantarSample};
+use exo_shared::bus::{BusError, Pub, Sub};
+use exo_shared::payload::{ImuSample, PlantarSample, ProbeRequest, flags};
 use exo_shared::{clock, shutdown::Shutdown};
+
+/// Requests of `latency-probe --active`: the next IMU sample after a request is published
+/// marked with [`flags::PROBE`]. Checked once per burst, without blocking.
+pub struct Probe {
+    requests: Sub<ProbeRequest>,
+    pending: bool,
+    /// Samples marked so far.
+    pub marked: u64,
+}
+
+impl Probe {
+    pub fn new(requests: Sub<ProbeRequest>) -> Self {
+        Self {
+            requests,
+            pending: false,
+            marked: 0,
+        }
+    }
+
+    /// Looks for new requests (call between bursts).
+    pub fn check(&mut self) {
+        let pending = &mut self.pending;
+        let _ = self.requests.drain(|_| *pending = true);
+    }
+
+    /// Marks `sample_flags` if a request is pending.
+    pub fn mark(&mut self, sample_flags: &mut u32) {
+        if self.pending {
+            self.pending = false;
+            self.marked += 1;
+            *sample_flags |= flags::PROBE;
+        }
+    }
+}
 
 /// Counters of a publishing run.
 #[derive(Debug, Default, Clone, Copy)]
@@ -26,6 +60,19 @@ pub fn run(
     speed: f64,
     shutdown: &Shutdown,
     until_ns: Option<u64>,
+) -> Result<Published, BusError> {
+    run_with_probe(samples, imu, plantar, speed, shutdown, until_ns, None)
+}
+
+/// [`run`], marking a sample for each request of `latency-probe --active`.
+pub fn run_with_probe(
+    samples: impl Iterator<Item = Raw>,
+    imu: &Pub<ImuSample>,
+    plantar: &Pub<PlantarSample>,
+    speed: f64,
+    shutdown: &Shutdown,
+    until_ns: Option<u64>,
+    mut probe: Option<&mut Probe>,
 ) -> Result<Published, BusError> {
     let mut out = Published::default();
     let mut samples = samples.peekable();
@@ -52,7 +99,10 @@ pub fn run(
         }
         clock::sleep_until_ns(due);
         match s {
-            Raw::Imu(v) => {
+            Raw::Imu(mut v) => {
+                if let Some(p) = probe.as_deref_mut() {
+                    p.mark(&mut v.flags);
+                }
                 imu.send_stamped_quiet(v, |v, now| {
                     if speed != 1.0 {
                         v.t_recv_ns = now;
@@ -78,6 +128,9 @@ pub fn run(
             .peek()
             .is_none_or(|n| pace(n.t_recv_ns()) > clock::now_ns());
         if burst_over {
+            if let Some(p) = probe.as_deref_mut() {
+                p.check();
+            }
             if pending_imu {
                 imu.notify()?;
             }

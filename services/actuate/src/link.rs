@@ -780,7 +780,10 @@ mod tests {
         // the host has been up for less than 2^32 µs (71.6 min); compare with the truncation.
         let rx = t.t_written_ns + 1_000_000;
         let expected = to_board_us(rx) as i64 * 1_000 - rx as i64;
-        assert!((off - expected).abs() <= 5_000, "offset {off}, expected {expected}");
+        assert!(
+            (off - expected).abs() <= 5_000,
+            "offset {off}, expected {expected}"
+        );
         assert!((1_999_000..=2_001_000).contains(&rtt), "rtt {rtt}");
         let rx_host = a.t_written_ns + 1_000_000;
         let ack = encode(

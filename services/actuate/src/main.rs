@@ -29,7 +29,7 @@ use exo_actuate::link::{self, BoardWriter, LinkError, LinkShared};
 use exo_actuate::protocol::{BoardConfig, status};
 use exo_actuate::scheduler::{Action, DROP_REASON_NAMES, Scheduler, safe_reason};
 use exo_shared::bus::{Bus, BusError, Pub};
-use exo_shared::payload::{ActuatorEvent, AssistCommand, actuator_event, flags, side};
+use exo_shared::payload::{ActuatorEvent, AssistCommand, actuator_event, flags, role, side};
 use exo_shared::{clock, logging, ready, shutdown::Shutdown, topics};
 
 const MS: u64 = 1_000_000;
@@ -397,10 +397,14 @@ fn run(args: Args) -> Result<()> {
             }
         }
 
+        let mut probe_frame = None;
         match predictions.drain(|p| {
             let t_in = clock::now_ns();
             tracing::trace!(frame = p.frame_index, events = p.events, "prediction");
             sched.on_prediction(t_in, p, &mut |a| exec.run(a));
+            if p.flags & flags::PROBE != 0 && p.role == role::ACTIVE {
+                probe_frame = Some(p.frame_index);
+            }
         }) {
             Ok(d) if d.publishers_died > 0 => {
                 predictors_died += d.publishers_died;
@@ -410,6 +414,27 @@ fn run(args: Args) -> Result<()> {
             Err(e) => break Err(anyhow::Error::new(e).context("receiving predictions")),
         }
         sched.poll(clock::now_ns(), &mut |a| exec.run(a));
+        if let Some(frame_index) = probe_frame {
+            // latency-probe --active: answer a marked prediction with a write to the board
+            // (TIME, which changes nothing there) so the chain is timed to the actuator output.
+            match exec.writer.time() {
+                Ok(w) => {
+                    exec.write_ok();
+                    exec.publish(ActuatorEvent {
+                        cmd_seq: 0,
+                        frame_index,
+                        t_host_ns: w.t_written_ns,
+                        t_board_ns: 0,
+                        t_board_host_ns: 0,
+                        kind: actuator_event::PROBE_ECHO,
+                        side: u32::MAX,
+                        status: 0,
+                        _pad: 0,
+                    });
+                }
+                Err(e) => exec.write_failed(&e),
+            }
+        }
 
         let now = clock::now_ns();
         if now >= next_sync {

@@ -157,7 +157,10 @@ impl<const N: usize> Stream<N> {
 
     /// Time of the last point at or before `t`.
     fn before_or_at(&self, t: u64) -> Option<u64> {
-        (0..self.len).map(|i| self.get(i).t).take_while(|&pt| pt <= t).last()
+        (0..self.len)
+            .map(|i| self.get(i).t)
+            .take_while(|&pt| pt <= t)
+            .last()
     }
 
     /// The first point at or after `t`.
@@ -209,6 +212,8 @@ pub struct Resampler {
     /// Receipt time of the first sample: streams that have not spoken are waited for until
     /// `max_wait` after it, so the first frame has every stream that exists.
     first_recv: Option<u64>,
+    /// A probe-marked sample arrived: the next frame carries [`flags::PROBE`].
+    probe_pending: bool,
     stats: Stats,
 }
 
@@ -226,6 +231,7 @@ impl Resampler {
             cfg,
             next_index: None,
             first_recv: None,
+            probe_pending: false,
             stats: Stats::default(),
         }
     }
@@ -260,6 +266,7 @@ impl Resampler {
             mask: 1,
             v,
         };
+        self.probe_pending |= s.flags & flags::PROBE != 0;
         if stream.push(p, &mut self.stats) {
             self.stats.imu_samples += 1;
             self.first_recv.get_or_insert(s.t_recv_ns);
@@ -426,7 +433,10 @@ impl Resampler {
             out.flags |= flags::GAP;
             self.stats.gap_frames += 1;
         }
-        out.flags |= sample_flags & (flags::PROBE | flags::REPLAY | flags::SIMULATED);
+        out.flags |= sample_flags & (flags::REPLAY | flags::SIMULATED);
+        if std::mem::take(&mut self.probe_pending) {
+            out.flags |= flags::PROBE;
+        }
         out.source = if sample_flags & flags::REPLAY != 0 {
             source::REPLAY
         } else if sample_flags & flags::SIMULATED != 0 {
@@ -729,6 +739,28 @@ mod tests {
         assert_eq!(resumed.first(), Some(&6000));
         // 10 frames of data, then at most max_wait of held frames
         assert!(resumed.len() <= 15, "{resumed:?}");
+    }
+
+    #[test]
+    fn a_probe_marked_sample_marks_exactly_the_next_frame() {
+        let mut r = Resampler::new(Config::default());
+        let mut out = Frame::zeroed();
+        let mut marked = vec![];
+        for n in 0..100u64 {
+            let t = 1_000 * MS + n * MS;
+            let mut a = imu(0, n, t, t, 1.0);
+            if n == 33 {
+                a.flags |= flags::PROBE; // between grid points
+            }
+            r.push_imu(&a);
+            r.push_imu(&imu(1, n, t, t, 1.0));
+            while r.poll(t + 61 * MS, &mut out) {
+                if out.flags & flags::PROBE != 0 {
+                    marked.push(out.index);
+                }
+            }
+        }
+        assert_eq!(marked.len(), 1, "{marked:?}");
     }
 
     #[test]
