@@ -9,6 +9,7 @@
 //! each stamped with the host time it was received; the rest of the pipeline cannot tell the
 //! sources apart.
 
+pub mod hw;
 pub mod publish;
 pub mod replay;
 pub mod sim;
