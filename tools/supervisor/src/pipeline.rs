@@ -299,12 +299,15 @@ fn check_prefix(
         .map_err(|e| ctx.invalid(span, field, e.to_string()))
 }
 
+/// A value with its span in the file (when parsing).
+type AtSpan<T> = (T, Option<Range<usize>>);
+
 /// Checks the knobs: `priority` and the CPUs with their spans (when parsing).
 fn check_tuning(
     ctx: &Ctx,
     i: usize,
-    priority: Option<(u64, Option<Range<usize>>)>,
-    cpus: Option<(&[(u64, Option<Range<usize>>)], Option<Range<usize>>)>,
+    priority: Option<AtSpan<u64>>,
+    cpus: Option<AtSpan<&[AtSpan<u64>]>>,
 ) -> Result<(), PipelineError> {
     if let Some((p, span)) = priority
         && !(1..=tuning::MAX_RT_PRIORITY).contains(&p)
@@ -555,16 +558,15 @@ impl Pipeline {
                 MAX_WINDOW_S,
                 "s",
             )?;
-            let cpus: Option<(Vec<(u64, Option<Range<usize>>)>, Option<Range<usize>>)> =
-                s.cpu_affinity.as_ref().map(|l| {
-                    (
-                        l.get_ref()
-                            .iter()
-                            .map(|c| (*c.get_ref(), Some(c.span())))
-                            .collect(),
-                        Some(l.span()),
-                    )
-                });
+            let cpus: Option<AtSpan<Vec<AtSpan<u64>>>> = s.cpu_affinity.as_ref().map(|l| {
+                (
+                    l.get_ref()
+                        .iter()
+                        .map(|c| (*c.get_ref(), Some(c.span())))
+                        .collect(),
+                    Some(l.span()),
+                )
+            });
             check_tuning(
                 &ctx,
                 i,
@@ -688,7 +690,7 @@ impl Pipeline {
                 MAX_WINDOW_S,
                 "s",
             )?;
-            let cpus: Vec<(u64, Option<Range<usize>>)> = s
+            let cpus: Vec<AtSpan<u64>> = s
                 .tuning
                 .cpu_affinity
                 .iter()

@@ -282,12 +282,11 @@ pub fn spawn(req: &SpawnRequest) -> Result<Proc, SupervisorError> {
     } else {
         cmd.env_remove(tuning::LOCK_MEMORY_ENV);
     }
-    let (tune, tune_report) = match tuning::prepare(&spec.tuning)
-        .map_err(os_err(name, "preparing the tuning knobs"))?
-    {
-        Some((p, r)) => (Some(p), Some(r)),
-        None => (None, None),
-    };
+    let (tune, tune_report) =
+        match tuning::prepare(&spec.tuning).map_err(os_err(name, "preparing the tuning knobs"))? {
+            Some((p, r)) => (Some(p), Some(r)),
+            None => (None, None),
+        };
 
     // Everything the child needs between fork and exec is prepared here: no allocation there.
     let head = format!("=== start #{} pid ", req.start_no).into_bytes();
