@@ -12,10 +12,10 @@
 //! locks, `MCL_FUTURE` included, "are not inherited by a child created via fork(2) and are
 //! automatically removed (unlocked) during an execve(2)". So the supervisor cannot lock a
 //! service's memory for it. `lock_memory` therefore only makes locking possible (the limit
-//! would otherwise stop an unprivileged service at 8 MiB) and sets [`LOCK_MEMORY_ENV`]; a
-//! service has to call `mlockall(MCL_CURRENT | MCL_FUTURE)` itself at startup. Once the service
-//! is ready the supervisor reads its `VmLck` from `/proc/<pid>/status` and warns when nothing
-//! is locked (no service of this repository does it yet; see `docs/performance.md`).
+//! would otherwise stop an unprivileged service at 8 MiB) and sets [`LOCK_MEMORY_ENV`]; the
+//! service calls `mlockall(MCL_CURRENT | MCL_FUTURE)` itself (every service of this repository
+//! does, in `exo_shared::ready::notify_ready`). Once the service is ready the supervisor reads
+//! its `VmLck` from `/proc/<pid>/status` and warns when nothing is locked.
 //!
 //! A knob that the kernel refuses (no `CAP_SYS_NICE` for SCHED_FIFO, a CPU that does not
 //! exist) does not stop the start: the child records the failed call and its `errno` in a pipe
@@ -27,7 +27,7 @@ use std::os::fd::{AsRawFd, FromRawFd, OwnedFd, RawFd};
 
 /// Environment variable set to `1` for a service with `lock_memory = true`: a request to call
 /// `mlockall(MCL_CURRENT | MCL_FUTURE)` at startup (the supervisor cannot do it across exec).
-pub const LOCK_MEMORY_ENV: &str = "EXO_LOCK_MEMORY";
+pub const LOCK_MEMORY_ENV: &str = exo_shared::ready::LOCK_MEMORY_ENV;
 
 /// Highest SCHED_FIFO priority on Linux.
 pub const MAX_RT_PRIORITY: u64 = 99;
