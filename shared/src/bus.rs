@@ -142,7 +142,7 @@ impl Bus {
             .publish_subscribe::<T>()
             .enable_safe_overflow(true)
             .subscriber_max_buffer_size(topic.max_buffer)
-            .history_size(0)
+            .history_size(topic.history)
             .max_publishers(topic.max_publishers)
             .max_subscribers(topic.max_subscribers)
             .max_nodes(topic.max_publishers + topic.max_subscribers)
@@ -192,6 +192,18 @@ impl Bus {
         self.subscriber_with_buffer(topic, topic.buffer)
     }
 
+    /// A control-path subscriber that first receives up to `history` of the samples the
+    /// service keeps (at most [`Topic::history`]); iceoryx2 delivers them with the next sample
+    /// the publisher sends after this subscriber connected.
+    pub fn subscriber_with_history<T: Payload>(
+        &self,
+        topic: &Topic<T>,
+        history: usize,
+    ) -> Result<Sub<T>, BusError> {
+        let history = history.min(topic.history);
+        self.subscriber_built(topic, topic.buffer.max(history), history)
+    }
+
     /// A read-only observer (latency-probe, recorder, console): a subscriber with its own
     /// buffer. With safe overflow an observer that falls behind loses its oldest samples; it
     /// never slows a publisher.
@@ -208,10 +220,20 @@ impl Bus {
         topic: &Topic<T>,
         buffer: usize,
     ) -> Result<Sub<T>, BusError> {
+        self.subscriber_built(topic, buffer, 0)
+    }
+
+    fn subscriber_built<T: Payload>(
+        &self,
+        topic: &Topic<T>,
+        buffer: usize,
+        history: usize,
+    ) -> Result<Sub<T>, BusError> {
         let (pubsub, event) = self.services(topic)?;
         let subscriber = pubsub
             .subscriber_builder()
             .buffer_size(buffer)
+            .history_request(history)
             .create()
             .map_err(|e| svc_err("create subscriber", topic.name, e))?;
         let listener = event
@@ -271,6 +293,16 @@ impl<T: Payload> Pub<T> {
         stamp(sample.payload_mut(), clock::now_ns());
         sample.send().map_err(|e| svc_err("send", self.name, e))?;
         Ok(())
+    }
+
+    /// Connects subscribers that joined since the last send and hands them the service's
+    /// history, without sending anything: for a rare publisher (the control state) whose late
+    /// joiners must not wait for the next change.
+    pub fn update_connections(&self) -> Result<(), BusError> {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        self.publisher
+            .update_connections()
+            .map_err(|e| svc_err("update connections", self.name, e))
     }
 
     /// Wakes the subscribers.

@@ -283,7 +283,11 @@ pub mod actuator_event {
     /// A probe-marked prediction reached the actuator, which wrote a (harmless) TIME frame to
     /// the board at `t_host_ns`: the end of the chain for `latency-probe --active`.
     pub const PROBE_ECHO: u32 = 10;
-    pub const NAMES: [&str; 11] = [
+    /// The actuator acted on this prediction (`frame_index`, `predictor_id`): the one prediction
+    /// per frame the scheduler takes (active role, fresh, first for the frame). Published for
+    /// observers (chaos, console) at 100 Hz.
+    pub const ACTED: u32 = 11;
+    pub const NAMES: [&str; 12] = [
         "?",
         "sent",
         "acked",
@@ -295,6 +299,7 @@ pub mod actuator_event {
         "dropped",
         "nack",
         "probe-echo",
+        "acted",
     ];
 }
 
@@ -313,7 +318,7 @@ pub mod drop_reason {
 /// An event of the actuator or of the board.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable, ZeroCopySend)]
-#[type_name("exo::ActuatorEvent.v1")]
+#[type_name("exo::ActuatorEvent.v2")]
 pub struct ActuatorEvent {
     /// Command the event belongs to (0 when none).
     pub cmd_seq: u64,
@@ -332,6 +337,29 @@ pub struct ActuatorEvent {
     /// Kind-specific status ([`drop_reason`] for drops, board status for NACK).
     pub status: u32,
     pub _pad: u32,
+    /// Predictor whose prediction the event stems from (0 when none). v2.
+    pub predictor_id: u64,
+}
+
+/// The supervisor's control state, published on [`crate::topics::CONTROL`] (history 1: a
+/// process that starts later reads the latest state at once). Each message replaces the
+/// previous one.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable, ZeroCopySend)]
+#[type_name("exo::Control.v1")]
+pub struct Control {
+    /// Increments with every message of one supervisor.
+    pub seq: u64,
+    /// When the supervisor published it (CLOCK_MONOTONIC ns). A predictor ignores handovers
+    /// published before it started (they concern its predecessors).
+    pub t_ns: u64,
+    /// Handover: the first frame index for which the predictor `active_pid` is the active one
+    /// and every other predictor is a shadow (0: no handover in this message).
+    pub from_frame: u64,
+    /// Handover: process id of the predictor that becomes active at `from_frame`.
+    pub active_pid: u32,
+    /// 1: emergency stop latched — motors zero, no assist until it is cleared.
+    pub estop: u32,
 }
 
 /// The versioned type name a payload travels under (its `#[type_name]`).
@@ -366,7 +394,8 @@ layout!(PlantarSample, size 72, force at 56);
 layout!(Frame, size 200, force at 168);
 layout!(Prediction, size 128, force at 96);
 layout!(AssistCommand, size 72, flags at 68);
-layout!(ActuatorEvent, size 56, _pad at 52);
+layout!(ActuatorEvent, size 64, predictor_id at 56);
+layout!(Control, size 32, estop at 28);
 layout!(ProbeRequest, size 16, t_request_ns at 8);
 
 #[cfg(test)]

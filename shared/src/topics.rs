@@ -23,6 +23,10 @@ pub struct Topic<T> {
     pub max_publishers: usize,
     /// Subscribers at once: the consumer stage plus observers (probe, recorder, console).
     pub max_subscribers: usize,
+    /// Samples the service keeps for late joiners (a subscriber asks for them with
+    /// `Bus::subscriber_with_history`): the last frames for a predictor that starts during a
+    /// live swap or after a crash, the latest control state.
+    pub history: usize,
     _t: core::marker::PhantomData<fn() -> T>,
 }
 
@@ -41,8 +45,14 @@ impl<T> Topic<T> {
             buffer,
             max_publishers,
             max_subscribers,
+            history: 0,
             _t: core::marker::PhantomData,
         }
+    }
+
+    const fn with_history(mut self, history: usize) -> Self {
+        self.history = history;
+        self
     }
 }
 
@@ -54,7 +64,13 @@ pub const IMU: Topic<ImuSample> = Topic::new("exo/raw/imu", RAW_EVENT, 1024, 4, 
 /// Raw insole samples, 200 Hz per foot.
 pub const PLANTAR: Topic<PlantarSample> = Topic::new("exo/raw/plantar", RAW_EVENT, 256, 4, 8);
 /// 100 Hz frames from the resampler.
-pub const FRAMES: Topic<Frame> = Topic::new("exo/frames", "exo/frames", 128, 4, 8);
+///
+/// The service keeps the last [`FRAME_HISTORY`] frames, so a predictor that starts later (a live
+/// swap, a restart after a crash) fills its window at once instead of waiting n frames.
+pub const FRAMES: Topic<Frame> =
+    Topic::new("exo/frames", "exo/frames", 128, 4, 8).with_history(FRAME_HISTORY);
+/// Frames kept for late joiners: the longest window a model may have.
+pub const FRAME_HISTORY: usize = 100;
 /// Predictions, one per frame per predictor (two predictors during a live swap).
 pub const PREDICTIONS: Topic<Prediction> =
     Topic::new("exo/predictions", "exo/predictions", 128, 4, 8);
@@ -63,6 +79,11 @@ pub const COMMANDS: Topic<AssistCommand> = Topic::new("exo/commands", "exo/comma
 /// Actuator and board events (for observers).
 pub const ACTUATOR_EVENTS: Topic<ActuatorEvent> =
     Topic::new("exo/actuator-events", "exo/actuator-events", 256, 4, 8);
+
+/// The supervisor's control state (handover to a new predictor, e-stop). Latest wins; the
+/// last one is kept for processes that start later.
+pub const CONTROL: Topic<Control> =
+    Topic::new("exo/control", "exo/control", 8, 2, 8).with_history(1);
 
 /// Probe requests of `latency-probe --active` to `acquire` (rare; never on the control path's
 /// critical section: `acquire` only peeks at it between bursts).

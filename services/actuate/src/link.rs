@@ -422,6 +422,7 @@ impl BoardReader {
                     side: side_mask::to_side(e.side_mask),
                     status,
                     _pad: 0,
+                    predictor_id: 0,
                 };
                 tracing::debug!(
                     cmd_seq,
@@ -536,6 +537,7 @@ impl BoardReader {
             side,
             status: u32::from(a.status),
             _pad: 0,
+            predictor_id: 0,
         });
     }
 

@@ -11,7 +11,12 @@
 //! * a reader thread decodes the board's frames and publishes ACKED / NACK / STARTED / DONE
 //!   through its own bus node (iceoryx2 ports are `!Send`);
 //! * SIGINT / SIGTERM: STOP to the board, then exit 0. SIGUSR1 is an e-stop (STOP now, latched),
-//!   SIGUSR2 releases it.
+//!   SIGUSR2 releases it. The same e-stop comes as a command through the supervisor
+//!   (`exo-ctl estop`, the console's button): the latched `estop` of the control state on
+//!   `exo/control`, whose listener wakes the control loop at once;
+//! * every prediction the scheduler takes (the active one, first per frame) is published as an
+//!   `ACTED` event with its predictor, for observers that check "one acted-on prediction per
+//!   frame" across swaps and crashes.
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -134,6 +139,7 @@ impl Executor {
                         side: cmd.side,
                         status: cmd.flags,
                         _pad: 0,
+                        predictor_id: cmd.predictor_id,
                     });
                     tracing::debug!(
                         cmd_seq = cmd.seq,
@@ -160,6 +166,7 @@ impl Executor {
                         side: u32::MAX,
                         status: reason,
                         _pad: 0,
+                        predictor_id: 0,
                     });
                     tracing::info!(reason = reason_name(reason), "STOP sent to the board");
                 }
@@ -279,6 +286,9 @@ fn run(args: Args) -> Result<()> {
 
     let bus = Bus::open("actuate").context("joining the bus")?;
     let predictions = bus.subscriber(&topics::PREDICTIONS)?;
+    // The supervisor's control state: e-stop from exo-ctl or the console (and, for a restarted
+    // actuator, the e-stop still latched).
+    let control = bus.subscriber_with_history(&topics::CONTROL, 1)?;
     let commands = bus.publisher(&topics::COMMANDS)?;
     let events = bus.publisher(&topics::ACTUATOR_EVENTS)?;
     let reader = link::spawn_reader(reader_port, shared.clone(), || {
@@ -335,6 +345,10 @@ fn run(args: Args) -> Result<()> {
     let guard = ws
         .attach_notification(predictions.listener())
         .map_err(|e| anyhow!("attaching the prediction listener to the WaitSet: {e:?}"))?;
+    let control_guard = ws
+        .attach_notification(control.listener())
+        .map_err(|e| anyhow!("attaching the control listener to the WaitSet: {e:?}"))?;
+    let mut control_estop = false;
     ready::notify_ready();
     tracing::info!(
         t_dr_ms = cfg.t_dr_ms,
@@ -386,6 +400,9 @@ fn run(args: Args) -> Result<()> {
                         if id.has_event_from(&guard) {
                             tracing::trace!("predictions waiting");
                         }
+                        if id.has_event_from(&control_guard) {
+                            tracing::trace!("control state waiting");
+                        }
                         CallbackProgression::Continue
                     },
                     timeout,
@@ -395,6 +412,27 @@ fn run(args: Args) -> Result<()> {
             } else {
                 clock::sleep_until_ns(deadline);
             }
+        }
+
+        // Control before predictions: an e-stop wins over anything that arrived with it.
+        let mut latest = None;
+        if let Err(e) = control.drain(|c| latest = Some(*c)) {
+            break Err(anyhow::Error::new(e).context("receiving the control state"));
+        }
+        if let Some(c) = latest {
+            let want = c.estop != 0;
+            if want && !control_estop {
+                tracing::warn!(seq = c.seq, "e-stop (control command): motors off, latched until cleared");
+                sched.estop(clock::now_ns(), &mut |a| exec.run(a));
+            } else if !want && control_estop {
+                if sched.clear_estop() {
+                    tracing::info!(
+                        resume_after = cfg.resume_after,
+                        "e-stop cleared (control command): assisting after fresh predictions"
+                    );
+                }
+            }
+            control_estop = want;
         }
 
         let mut probe_frame = None;
@@ -430,6 +468,7 @@ fn run(args: Args) -> Result<()> {
                         side: u32::MAX,
                         status: 0,
                         _pad: 0,
+                        predictor_id: 0,
                     });
                 }
                 Err(e) => exec.write_failed(&e),

@@ -66,6 +66,14 @@ pub const DROP_REASON_NAMES: [&str; 7] = [
     "queue-full",
 ];
 
+/// `status` bits of an [`actuator_event::ACTED`] event.
+pub mod acted {
+    /// The prediction was fresh (young enough, no held values).
+    pub const FRESH: u32 = 1 << 0;
+    /// The actuator was assisting (not in its safe state) after taking it.
+    pub const ASSISTING: u32 = 1 << 1;
+}
+
 /// Planned sends held at once.
 pub const MAX_PENDING: usize = 16;
 /// A planned send more than this far after the prediction arrived is refused.
@@ -95,8 +103,12 @@ pub struct Counters {
     pub duplicates: u64,
     /// Ignored: a frame older than one already seen.
     pub out_of_order: u64,
-    /// Older than `max_prediction_age_ms` on arrival.
+    /// Older than `max_prediction_age_ms` on arrival, or made from a frame with held values
+    /// (`gap`).
     pub stale: u64,
+    /// Of the accepted predictions, those made from a frame with held IMU values
+    /// ([`flags::GAP`]).
+    pub gap: u64,
     /// Swing-onset events seen on accepted predictions.
     pub swing_onsets: u64,
     /// Assists planned for later.
@@ -263,7 +275,14 @@ impl Scheduler {
         self.last_frame = Some(p.frame_index);
         self.check_watchdog(now_ns, emit);
 
-        let fresh = now_ns.saturating_sub(p.t_frame_ns) <= self.max_age_ns;
+        // A frame the resampler had to fill with held IMU values (a sensor went silent) is
+        // stale data, however young the frame: it neither causes an assist nor feeds the
+        // watchdog.
+        let gap = p.flags & flags::GAP != 0;
+        if gap {
+            self.counters.gap += 1;
+        }
+        let fresh = !gap && now_ns.saturating_sub(p.t_frame_ns) <= self.max_age_ns;
         if fresh {
             self.last_fresh_ns = now_ns;
             if let Mode::Safe { reason, fresh } = self.mode {
@@ -288,6 +307,15 @@ impl Scheduler {
                 self.mode = Mode::Safe { reason, fresh: 0 };
             }
         }
+        let mut acted = host_event(
+            now_ns,
+            actuator_event::ACTED,
+            u32::MAX,
+            acted::FRESH * u32::from(fresh) | acted::ASSISTING * u32::from(self.mode == Mode::Active),
+            p.frame_index,
+        );
+        acted.predictor_id = p.predictor_id;
+        emit(Action::Event(acted));
 
         for foot in 0..FEET {
             if p.events & event::swing_onset(foot) == 0 {
@@ -532,6 +560,7 @@ pub fn host_event(
         side,
         status,
         _pad: 0,
+        predictor_id: 0,
     }
 }
 

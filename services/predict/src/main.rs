@@ -42,9 +42,14 @@ struct Args {
     /// Number of IMUs in the frames (the model must not need more).
     #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=MAX_IMUS as i64))]
     imus: u32,
-    /// Whether the actuator acts on these predictions.
+    /// Whether the actuator acts on these predictions. A shadow becomes active when the
+    /// supervisor hands over to it (a live swap).
     #[arg(long, value_enum, default_value_t = Role::Active)]
     role: Role,
+    /// Refuse a model whose horizon s is shorter than this many frames (the pipeline's delay
+    /// t_d: a shorter horizon cannot act on time).
+    #[arg(long, value_name = "FRAMES", default_value_t = 0)]
+    min_horizon: u32,
 }
 
 fn main() -> ExitCode {
@@ -82,6 +87,95 @@ fn load_gait(path: Option<&PathBuf>) -> anyhow::Result<GaitConfig> {
     toml::from_str(&text).with_context(|| format!("{}: invalid gait settings", p.display()))
 }
 
+/// A frame older than this on arrival is from the service's history (warm-up).
+const WARMUP_AGE_NS: u64 = 3 * FRAME_PERIOD_NS;
+
+/// Refuses a model that cannot serve this pipeline, naming what does not fit.
+fn check_fit(model: &Model, origin: &str, args: &Args) -> anyhow::Result<()> {
+    if model.sites().len() > args.imus as usize {
+        bail!(
+            "{origin} does not fit: the model needs {} IMU sites ({:?}) but the frames carry {} \
+             (--imus)",
+            model.sites().len(),
+            model.sites(),
+            args.imus
+        );
+    }
+    let mask = model.force_mask();
+    for foot in 0..exo_shared::payload::FEET {
+        let toe = 1u32 << (foot * exo_shared::payload::MAX_CELLS + exo_shared::payload::cell::TOE);
+        if mask & toe == 0 {
+            bail!(
+                "{origin} does not fit: it does not predict the {} toe force, which the assist \
+                 timing needs (toe force falls to the threshold: swing starts)",
+                exo_shared::payload::side::NAMES[foot]
+            );
+        }
+    }
+    if (model.horizon() as u32) < args.min_horizon {
+        bail!(
+            "{origin} does not fit: its horizon is s = {} frames ({} ms) but this pipeline needs \
+             at least {} frames (--min-horizon: the measured delay t_d)",
+            model.horizon(),
+            model.horizon() * 10,
+            args.min_horizon
+        );
+    }
+    Ok(())
+}
+
+/// The role this predictor's predictions carry, frame by frame, through handovers.
+///
+/// The supervisor announces a handover some frames ahead: "from frame F, the predictor with
+/// pid P is active". P becomes active at F, every other predictor a shadow at F, so each frame
+/// has exactly one active prediction. Announcements older than this process are about its
+/// predecessors and are ignored (the control state is kept for late joiners).
+struct Handover {
+    current: u32,
+    pending: Option<(u64, u32)>,
+    last_seq: Option<u64>,
+}
+
+impl Handover {
+    fn new(initial: u32) -> Self {
+        Self {
+            current: initial,
+            pending: None,
+            last_seq: None,
+        }
+    }
+
+    fn on_control(&mut self, c: &exo_shared::payload::Control, started_ns: u64, my_pid: u32) {
+        if c.from_frame == 0 || c.t_ns < started_ns || self.last_seq == Some(c.seq) {
+            return;
+        }
+        self.last_seq = Some(c.seq);
+        let new = if c.active_pid == my_pid {
+            role::ACTIVE
+        } else {
+            role::SHADOW
+        };
+        tracing::info!(
+            from_frame = c.from_frame,
+            active_pid = c.active_pid,
+            "handover announced: {} from frame {}",
+            if new == role::ACTIVE { "active" } else { "shadow" },
+            c.from_frame
+        );
+        self.pending = Some((c.from_frame, new));
+    }
+
+    fn role_for(&mut self, frame: u64) -> u32 {
+        if let Some((from, new)) = self.pending
+            && frame >= from
+        {
+            self.current = new;
+            self.pending = None;
+        }
+        self.current
+    }
+}
+
 fn run(args: Args) -> anyhow::Result<()> {
     let shutdown = Shutdown::install().context("installing signal handlers")?;
     let model = load_model(args.model.as_ref())?;
@@ -90,27 +184,24 @@ fn run(args: Args) -> anyhow::Result<()> {
         .model
         .as_ref()
         .map_or("the bundled model".to_string(), |p| p.display().to_string());
-    if model.sites().len() > args.imus as usize {
-        bail!(
-            "{origin}: the model needs {} IMU sites ({:?}) but the frames carry {} (--imus)",
-            model.sites().len(),
-            model.sites(),
-            args.imus
-        );
-    }
+    check_fit(&model, &origin, &args)?;
     let mut gait = GaitTracker::new(&gait_cfg).context("gait settings")?;
     let mut predictor = Predictor::new(&model);
     let horizon = model.horizon() as u32;
     let force_mask = model.force_mask();
     let model_id = model.model_id();
     let predictor_id = ((std::process::id() as u64) << 32) ^ (clock::now_ns() & 0xffff_ffff);
-    let role = match args.role {
+    let initial_role = match args.role {
         Role::Active => role::ACTIVE,
         Role::Shadow => role::SHADOW,
     };
 
+    let started_ns = clock::now_ns();
+    let my_pid = std::process::id();
     let bus = Bus::open("predict").context("joining the bus")?;
-    let frames = bus.subscriber(&topics::FRAMES)?;
+    // The frames the service kept: the window fills at once (a live swap, a restart).
+    let frames = bus.subscriber_with_history(&topics::FRAMES, topics::FRAME_HISTORY)?;
+    let control = bus.subscriber_with_history(&topics::CONTROL, 1)?;
     let predictions = bus.publisher(&topics::PREDICTIONS)?;
     ready::notify_ready();
     tracing::info!(
@@ -127,13 +218,28 @@ fn run(args: Args) -> anyhow::Result<()> {
     let mut input = vec![0f32; model.n_inputs()];
     let mut output = vec![0f32; model.n_outputs()];
     let mut last_index: Option<u64> = None;
-    let (mut published, mut resets) = (0u64, 0u64);
+    let (mut published, mut resets, mut warmup) = (0u64, 0u64, 0u64);
+    let mut handover = Handover::new(initial_role);
+    // Frames from the service's history are older than one period: they fill the window and
+    // the gait state, their predictions are not published (their time has passed).
+    let mut warming = true;
     let mut failure: Option<anyhow::Error> = None;
     while !shutdown.requested() && failure.is_none() {
         frames.wait(Duration::from_millis(100))?;
         frames.drain(|f: &Frame| {
             if failure.is_some() {
                 return;
+            }
+            // A handover is announced ahead of its frame: look before every frame.
+            loop {
+                match control.try_receive() {
+                    Ok(Some(c)) => handover.on_control(&c, started_ns, my_pid),
+                    Ok(None) => break,
+                    Err(e) => {
+                        failure = Some(e.into());
+                        return;
+                    }
+                }
             }
             let t_in = clock::now_ns();
             // A hole in the frame sequence (resampler restarted, frames lost): the window is
@@ -153,6 +259,22 @@ fn run(args: Args) -> anyhow::Result<()> {
             if !predictor.ready() {
                 return;
             }
+            if warming {
+                if t_in.saturating_sub(f.t_frame_ns) > WARMUP_AGE_NS {
+                    // Still stepping the gait tracker so its state is current.
+                    if let Err(e) = predictor.predict(&mut output) {
+                        failure = Some(anyhow::anyhow!("frame {}: {e}", f.index));
+                        return;
+                    }
+                    let mut force = [[0f32; exo_shared::payload::MAX_CELLS]; exo_shared::payload::FEET];
+                    model.scatter_output(&output, &mut force);
+                    gait.update(&force, force_mask);
+                    warmup += 1;
+                    return;
+                }
+                warming = false;
+                tracing::info!(warmup, index = f.index, "window filled; predicting");
+            }
             if let Err(e) = predictor.predict(&mut output) {
                 failure = Some(anyhow::anyhow!("frame {}: {e}", f.index));
                 return;
@@ -167,7 +289,7 @@ fn run(args: Args) -> anyhow::Result<()> {
             p.model_id = model_id;
             p.t_in_ns = t_in;
             p.horizon = horizon;
-            p.role = role;
+            p.role = handover.role_for(f.index);
             p.flags = f.flags & (flags::PROBE | flags::REPLAY | flags::SIMULATED | flags::GAP);
             p.force_mask = force_mask;
             p.phase = phase;
@@ -180,7 +302,7 @@ fn run(args: Args) -> anyhow::Result<()> {
             }
         })?;
     }
-    tracing::info!(published, resets, "predictor stopped");
+    tracing::info!(published, resets, warmup, "predictor stopped");
     match failure {
         Some(e) => Err(e),
         None => Ok(()),

@@ -351,7 +351,7 @@ pub fn pipeline(cfg: &ChainConfig, plan: &ChainPlan, prefix: &str) -> Result<Pip
         ));
     }
     let mut p = Pipeline::from_str(&text, "exo-bench pipeline")?;
-    p.bus_prefix = prefix.to_string();
+    p.set_bus_prefix(prefix);
     p.log_dir = plan.log_dir.clone();
     for s in &mut p.services {
         if let Some(dir) = &plan.bin_dir {

@@ -89,7 +89,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         pipeline.log_dir = out.join("logs");
     }
     if let Some(p) = &args.prefix {
-        pipeline.bus_prefix = p.clone();
+        pipeline.set_bus_prefix(p);
     }
     let prefix = pipeline.bus_prefix.clone();
     let log_dir = pipeline.log_dir.clone();

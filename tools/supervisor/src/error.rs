@@ -171,6 +171,9 @@ pub enum SupervisorError {
     #[error("no service named '{name}' in the pipeline (known: {})", known.join(", "))]
     UnknownService { name: String, known: Vec<String> },
 
+    #[error("control: {detail}")]
+    Control { detail: String },
+
     #[error("listing the iceoryx2 nodes of bus prefix {prefix:?} failed: {detail}")]
     NodeList { prefix: String, detail: String },
 }

@@ -43,12 +43,14 @@
 //! # let _ = report; Ok(()) }
 //! ```
 
+pub mod control;
 pub mod error;
 pub mod nodes;
 pub mod pipeline;
 pub mod process;
 pub mod restart;
 pub mod supervisor;
+pub mod swap;
 pub mod tuning;
 
 pub use error::{Location, PipelineError, SupervisorError};

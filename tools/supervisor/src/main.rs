@@ -76,7 +76,10 @@ fn main() -> Result<()> {
             requested = true;
             break;
         }
-        let events = sup.poll().context("watching the services")?;
+        // Sleeps on the control socket: a request (an e-stop) is answered at once.
+        let events = sup
+            .wait_and_poll(Duration::from_millis(args.poll_ms))
+            .context("watching the services")?;
         if !events.is_empty() {
             println!("{} {}", stamp(), status_line(&sup.status()));
         }
@@ -84,7 +87,6 @@ fn main() -> Result<()> {
             tracing::info!("no service left running");
             break;
         }
-        clock::sleep_until_ns(clock::now_ns() + args.poll_ms * 1_000_000);
     }
 
     let failed: Vec<String> = sup

@@ -22,7 +22,16 @@
 //! realtime_priority = 50     # optional: SCHED_FIFO 1..=99 (see `crate::tuning`)
 //! cpu_affinity = [1]         # optional: pin to these CPUs
 //! lock_memory = false        # optional: lift RLIMIT_MEMLOCK, ask the service to mlockall
+//! [swap]                     # live predictor swap (`exo-ctl swap MODEL`), all optional
+//! service = "predict"        # the predictor service; default: the one named "predict"
+//! shadow_frames = 200        # frames compared in shadow before the handover
+//! gate_mae_n = 50.0          # handover only if the shadow agrees within this MAE (N)
+//! handover_margin_frames = 10 # the handover frame is announced this far ahead
+//! timeout_ms = 30000         # a swap that has not handed over by then is abandoned
 //! ```
+//!
+//! `[supervisor] control_socket = "path"` moves the control socket (default:
+//! [`crate::control::default_socket_path`] of the bus prefix).
 //!
 //! Relative paths (`log_dir`, `cwd`, a `command` containing a `/`) are relative to the file's
 //! directory. Services run with that directory (or `cwd`) as their working directory, so
@@ -113,7 +122,49 @@ pub struct Pipeline {
     pub stop_grace: Duration,
     /// In start order.
     pub services: Vec<ServiceSpec>,
+    /// Where the supervisor answers `exo-ctl` and the console (absolute).
+    pub control_socket: PathBuf,
+    /// Live predictor swap settings.
+    pub swap: SwapSettings,
 }
+
+/// The `[swap]` table.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SwapSettings {
+    /// The predictor service (`None`: the pipeline has none to swap).
+    pub service: Option<String>,
+    pub shadow_frames: u32,
+    pub gate_mae_n: f64,
+    pub handover_margin_frames: u32,
+    pub timeout: Duration,
+}
+
+impl SwapSettings {
+    /// The defaults, with the service named "predict" if there is one.
+    pub fn defaults_for(services: &[ServiceSpec]) -> Self {
+        Self {
+            service: services
+                .iter()
+                .find(|s| s.name == DEFAULT_SWAP_SERVICE)
+                .map(|s| s.name.clone()),
+            shadow_frames: DEFAULT_SHADOW_FRAMES,
+            gate_mae_n: DEFAULT_GATE_MAE_N,
+            handover_margin_frames: DEFAULT_HANDOVER_MARGIN,
+            timeout: Duration::from_millis(DEFAULT_SWAP_TIMEOUT_MS),
+        }
+    }
+}
+
+/// The predictor service `[swap]` uses by default.
+pub const DEFAULT_SWAP_SERVICE: &str = "predict";
+/// Default `shadow_frames` (2 s at 100 Hz).
+pub const DEFAULT_SHADOW_FRAMES: u32 = 200;
+/// Default `gate_mae_n`.
+pub const DEFAULT_GATE_MAE_N: f64 = 50.0;
+/// Default `handover_margin_frames`.
+pub const DEFAULT_HANDOVER_MARGIN: u32 = 10;
+/// Default `timeout_ms`.
+pub const DEFAULT_SWAP_TIMEOUT_MS: u64 = 30_000;
 
 /// Default `[supervisor] log_dir`.
 pub const DEFAULT_LOG_DIR: &str = "logs";
@@ -142,6 +193,7 @@ const MAX_WINDOW_S: u64 = 7 * 86_400;
 struct RawFile {
     bus: Option<RawBus>,
     supervisor: Option<RawSupervisor>,
+    swap: Option<RawSwap>,
     #[serde(default)]
     service: Vec<RawService>,
 }
@@ -158,6 +210,17 @@ struct RawSupervisor {
     log_dir: Option<Spanned<String>>,
     ready_timeout_ms: Option<Spanned<u64>>,
     stop_grace_ms: Option<Spanned<u64>>,
+    control_socket: Option<Spanned<String>>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawSwap {
+    service: Option<Spanned<String>>,
+    shadow_frames: Option<Spanned<u64>>,
+    gate_mae_n: Option<Spanned<f64>>,
+    handover_margin_frames: Option<Spanned<u64>>,
+    timeout_ms: Option<Spanned<u64>>,
 }
 
 #[derive(Deserialize)]
@@ -417,7 +480,21 @@ impl Pipeline {
             log_dir: None,
             ready_timeout_ms: None,
             stop_grace_ms: None,
+            control_socket: None,
         });
+        let control_socket = match &sup.control_socket {
+            Some(d) => {
+                check_text(
+                    &ctx,
+                    "supervisor.control_socket".into(),
+                    d.get_ref(),
+                    span(d),
+                    true,
+                )?;
+                resolve(&base_dir, d.get_ref())
+            }
+            None => crate::control::default_socket_path(&bus_prefix),
+        };
         let log_dir = match &sup.log_dir {
             Some(d) => {
                 check_text(
@@ -599,6 +676,52 @@ impl Pipeline {
             });
         }
 
+        // [swap]
+        let mut swap = SwapSettings::defaults_for(&services);
+        if let Some(w) = raw.swap {
+            if let Some(name) = &w.service {
+                if !services.iter().any(|s| &s.name == name.get_ref()) {
+                    return Err(ctx.invalid(
+                        span(name),
+                        "swap.service".into(),
+                        format!(
+                            "no service is called {:?} (services: {})",
+                            name.get_ref(),
+                            services
+                                .iter()
+                                .map(|s| s.name.as_str())
+                                .collect::<Vec<_>>()
+                                .join(", ")
+                        ),
+                    ));
+                }
+                swap.service = Some(name.get_ref().clone());
+            }
+            if let Some(v) = &w.shadow_frames {
+                check_range(&ctx, "swap.shadow_frames".into(), *v.get_ref(), nspan(v), 1, 100_000, "frames")?;
+                swap.shadow_frames = *v.get_ref() as u32;
+            }
+            if let Some(v) = &w.gate_mae_n {
+                let g = *v.get_ref();
+                if !(g.is_finite() && g > 0.0) {
+                    return Err(ctx.invalid(
+                        Some(v.span()),
+                        "swap.gate_mae_n".into(),
+                        format!("{g} is not a positive force in N"),
+                    ));
+                }
+                swap.gate_mae_n = g;
+            }
+            if let Some(v) = &w.handover_margin_frames {
+                check_range(&ctx, "swap.handover_margin_frames".into(), *v.get_ref(), nspan(v), 2, 1_000, "frames")?;
+                swap.handover_margin_frames = *v.get_ref() as u32;
+            }
+            if let Some(v) = &w.timeout_ms {
+                check_range(&ctx, "swap.timeout_ms".into(), *v.get_ref(), nspan(v), 100, MAX_READY_TIMEOUT_MS, "ms")?;
+                swap.timeout = ms(*v.get_ref());
+            }
+        }
+
         Ok(Self {
             origin,
             base_dir,
@@ -607,6 +730,8 @@ impl Pipeline {
             ready_timeout: ms(ready_timeout_ms),
             stop_grace: ms(stop_grace_ms),
             services,
+            control_socket,
+            swap,
         })
     }
 
@@ -705,6 +830,15 @@ impl Pipeline {
             )?;
         }
         Ok(())
+    }
+
+    /// Moves the pipeline to another bus prefix; a control socket at the old prefix's default
+    /// path moves with it.
+    pub fn set_bus_prefix(&mut self, prefix: &str) {
+        if self.control_socket == crate::control::default_socket_path(&self.bus_prefix) {
+            self.control_socket = crate::control::default_socket_path(prefix);
+        }
+        self.bus_prefix = prefix.to_string();
     }
 
     /// The service called `name`.

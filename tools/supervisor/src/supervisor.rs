@@ -15,6 +15,9 @@ use crate::process::{self, Proc, ReadyCheck, SpawnRequest, StopHow};
 use crate::restart::{Decision, RestartTracker};
 use crate::tuning::{self, Knob, Tuning, TuningFailure};
 
+mod live;
+pub(crate) use live::Live;
+
 /// Lines of a service's log shown in readiness errors.
 const LOG_TAIL_LINES: usize = 20;
 /// Slice of a blocking readiness wait (responsiveness to exits and stop requests).
@@ -124,6 +127,10 @@ pub enum SupervisorEvent {
         pid: u32,
         waited: Duration,
     },
+    /// A step of a live predictor swap (started, refused, handed over, done, rolled back).
+    Swap { service: String, message: String },
+    /// The operator's control path: e-stop latched or cleared, a service restarted by request.
+    Control { message: String },
     /// The policy will start the service again after `delay`.
     RestartScheduled {
         service: String,
@@ -171,8 +178,9 @@ impl SupervisorEvent {
             | Self::Restarted { service, .. }
             | Self::GaveUp { service, .. }
             | Self::RestartFailed { service, .. }
-            | Self::TuningNotApplied { service, .. } => Some(service),
-            Self::NodesCleaned { .. } => None,
+            | Self::TuningNotApplied { service, .. }
+            | Self::Swap { service, .. } => Some(service),
+            Self::NodesCleaned { .. } | Self::Control { .. } => None,
         }
     }
 }
@@ -245,6 +253,8 @@ impl fmt::Display for SupervisorEvent {
                 knob: _,
                 detail,
             } => write!(f, "{service}: pid {pid}: {detail}; running without it"),
+            Self::Swap { service, message } => write!(f, "{service}: swap: {message}"),
+            Self::Control { message } => write!(f, "control: {message}"),
             Self::NodesCleaned { removed, failed } => write!(
                 f,
                 "bus: removed {removed} dead iceoryx2 node(s){}",
@@ -310,6 +320,8 @@ pub struct Supervisor {
     pending: Vec<SupervisorEvent>,
     stopped: bool,
     started_ns: u64,
+    /// The control socket, the control state on the bus, swaps.
+    live: Option<Live>,
 }
 
 fn ns(d: Duration) -> u64 {
@@ -354,9 +366,13 @@ impl Supervisor {
             pending: Vec::new(),
             stopped: false,
             started_ns: clock::now_ns(),
+            live: None,
         };
         // Leftovers of an earlier run that crashed would block our ports.
         sup.pending.extend(sup.sweep_nodes());
+        // The control plane before any service: an e-stop must be possible as soon as
+        // anything runs.
+        sup.live = Some(Live::open(&sup.pipeline)?);
         tracing::info!(
             pipeline = %sup.pipeline.origin,
             prefix = %sup.pipeline.bus_prefix,
@@ -388,6 +404,21 @@ impl Supervisor {
     pub fn poll(&mut self) -> Result<Vec<SupervisorEvent>, SupervisorError> {
         let mut events = std::mem::take(&mut self.pending);
         self.poll_slots(None, &mut events)?;
+        self.poll_live(Duration::ZERO, &mut events);
+        Ok(events)
+    }
+
+    /// Like [`poll`](Self::poll), but first waits up to `timeout` for a control request
+    /// (answered at once when one arrives): the loop of a supervisor that has nothing else to
+    /// wait on.
+    pub fn wait_and_poll(
+        &mut self,
+        timeout: Duration,
+    ) -> Result<Vec<SupervisorEvent>, SupervisorError> {
+        let mut events = std::mem::take(&mut self.pending);
+        self.poll_live(timeout, &mut events);
+        self.poll_slots(None, &mut events)?;
+        self.poll_live(Duration::ZERO, &mut events);
         Ok(events)
     }
 
@@ -509,6 +540,11 @@ impl Supervisor {
                 }
             }
         }
+        if let Some(live) = self.live.as_mut() {
+            live.stop_candidate(self.pipeline.stop_grace);
+        }
+        // The supervisor's own node goes before the sweep.
+        self.live = None;
         report.nodes = clean_dead_nodes(&self.pipeline.bus_prefix).map_err(|e| e.to_string());
         match &report.nodes {
             Ok(s) if s.removed > 0 || s.failed > 0 => {
@@ -977,7 +1013,8 @@ impl fmt::Debug for Supervisor {
 
 impl Drop for Supervisor {
     fn drop(&mut self) {
-        if !self.stopped && self.slots.iter().any(|s| s.proc.is_some()) {
+        let candidate = self.live.as_ref().is_some_and(Live::has_candidate);
+        if !self.stopped && (candidate || self.slots.iter().any(|s| s.proc.is_some())) {
             tracing::warn!("supervisor dropped without stop(): stopping its services");
             self.stop_all();
         }

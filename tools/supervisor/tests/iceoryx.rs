@@ -77,7 +77,8 @@ fn crashed_node_is_cleaned_before_the_restart_and_after_the_stop() {
     std::fs::write(&path, text).unwrap();
     let mut sup = Supervisor::start(Pipeline::from_file(&path).unwrap()).unwrap();
     let first = sup.service_status("holder").unwrap().pid.unwrap();
-    assert_eq!(nodes(&prefix), (1, 0));
+    // The holder's node and the supervisor's own (its control plane).
+    assert_eq!(nodes(&prefix), (2, 0));
 
     // A crash: the node cannot clean up after itself.
     // SAFETY: killing our own child.
@@ -93,7 +94,11 @@ fn crashed_node_is_cleaned_before_the_restart_and_after_the_stop() {
             .any(|e| matches!(e, SupervisorEvent::NodesCleaned { removed, .. } if *removed >= 1)),
         "the dead node was not cleaned: {events:#?}"
     );
-    assert_eq!(nodes(&prefix), (1, 0), "expected only the new node");
+    assert_eq!(
+        nodes(&prefix),
+        (2, 0),
+        "expected only the new node and the supervisor's"
+    );
 
     // SIGTERM kills the holder without cleanup too; the stop's sweep removes it.
     let report = sup.stop().unwrap();
