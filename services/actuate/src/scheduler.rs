@@ -654,6 +654,46 @@ mod tests {
     }
 
     #[test]
+    fn a_prediction_from_held_imu_values_never_causes_an_assist() {
+        // Regression: a frame the resampler filled with held IMU values (GAP, a sensor went
+        // silent) used to count as fresh when it was young.
+        let (mut s, mut sink, k) = active(&cfg());
+        let mut p = pred(k, event::SWING_ONSET_LEFT);
+        p.flags |= flags::GAP;
+        s.on_prediction(arrival(&p), &p, &mut sink.f());
+        s.poll(p.t_target_ns, &mut sink.f());
+        let a = sink.take();
+        assert!(assists(&a).is_empty(), "{a:?}");
+        let d = events(&a, actuator_event::DROPPED);
+        assert_eq!(d.len(), 1);
+        assert_eq!(d[0].status, drop_reason::STALE);
+        assert_eq!(s.counters().gap, 1);
+        // It is not fresh either: it does not keep the watchdog quiet.
+        let acted = events(&a, actuator_event::ACTED);
+        assert_eq!(acted.len(), 1);
+        assert_eq!(acted[0].status & acted::FRESH, 0);
+    }
+
+    #[test]
+    fn every_taken_prediction_is_reported_once_with_its_predictor() {
+        let (mut s, mut sink, k) = active(&cfg());
+        let p = pred(k, 0);
+        s.on_prediction(arrival(&p), &p, &mut sink.f());
+        // The same frame from another predictor (a swap's overlap) and a shadow: not taken.
+        let mut q = pred(k, 0);
+        q.predictor_id = 8;
+        s.on_prediction(arrival(&q), &q, &mut sink.f());
+        let mut r = pred(k + 1, 0);
+        r.role = role::SHADOW;
+        s.on_prediction(arrival(&r), &r, &mut sink.f());
+        let acted = events(&sink.take(), actuator_event::ACTED);
+        assert_eq!(acted.len(), 1);
+        assert_eq!(acted[0].frame_index, k);
+        assert_eq!(acted[0].predictor_id, 7);
+        assert_eq!(acted[0].status, acted::FRESH | acted::ASSISTING);
+    }
+
+    #[test]
     fn starts_safe_with_a_stop_and_resumes_after_fresh_predictions() {
         let mut s = Scheduler::new(&cfg()).unwrap();
         let mut sink = Sink::default();

@@ -308,3 +308,56 @@ fn run(args: Args) -> anyhow::Result<()> {
         None => Ok(()),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use exo_shared::payload::Control;
+
+    fn handover(seq: u64, t_ns: u64, from_frame: u64, active_pid: u32) -> Control {
+        Control {
+            seq,
+            t_ns,
+            from_frame,
+            active_pid,
+            estop: 0,
+        }
+    }
+
+    #[test]
+    fn the_named_predictor_becomes_active_and_the_other_shadow_at_the_same_frame() {
+        let (mut old, mut new) = (Handover::new(role::ACTIVE), Handover::new(role::SHADOW));
+        let c = handover(1, 100, 50, 2);
+        old.on_control(&c, 10, 1);
+        new.on_control(&c, 20, 2);
+        for k in 40..60 {
+            let (a, b) = (old.role_for(k), new.role_for(k));
+            // Exactly one active prediction per frame.
+            assert_ne!(a, b, "frame {k}");
+            assert_eq!(b == role::ACTIVE, k >= 50, "frame {k}");
+        }
+    }
+
+    #[test]
+    fn a_handover_published_before_the_process_started_is_ignored() {
+        // A predictor restarted after a crash reads the kept control state: the handover in it
+        // was for its predecessors and must not demote it.
+        let mut h = Handover::new(role::ACTIVE);
+        h.on_control(&handover(1, 100, 50, 99), 200, 7);
+        assert_eq!(h.role_for(60), role::ACTIVE);
+        // The same message again (history and live) counts once; an e-stop-only state
+        // (from_frame 0) is no handover.
+        h.on_control(&handover(2, 300, 0, 0), 200, 7);
+        assert_eq!(h.role_for(61), role::ACTIVE);
+    }
+
+    #[test]
+    fn a_later_handover_replaces_one_not_yet_reached() {
+        let mut h = Handover::new(role::SHADOW);
+        h.on_control(&handover(1, 100, 50, 7), 10, 7);
+        // Handed back before frame 50 arrived (the swap was abandoned).
+        h.on_control(&handover(2, 110, 55, 3), 10, 7);
+        assert_eq!(h.role_for(52), role::SHADOW);
+        assert_eq!(h.role_for(56), role::SHADOW);
+    }
+}

@@ -1,0 +1,65 @@
+//! The chaos test: under replay, repeated live swaps and rollbacks and kill -9 of random stages,
+//! bounded in time. The longer run is `exo-chaos --duration 600` (see docs/robustness.md).
+
+use std::time::Duration;
+
+use exo_tests::pipelines::fixture;
+use exo_tests::*;
+
+#[test]
+fn swaps_and_kills_under_replay_lose_no_frame_across_swaps_and_send_no_stale_assist() {
+    let dir = temp_dir("chaos");
+    let prefix = unique_prefix();
+    let out = dir.join("out");
+    let json = dir.join("report.json");
+    let alt = fixture("models/alt-n10-s15.safetensors");
+    let mut p = Proc::spawn(
+        "exo-chaos",
+        &[
+            "--duration",
+            "45",
+            "--seed",
+            "3",
+            "--interval",
+            "1.5",
+            "--prefix",
+            &prefix,
+            "--out",
+            &out.display().to_string(),
+            "--json",
+            &json.display().to_string(),
+            "--model",
+            &alt.display().to_string(),
+        ],
+        &prefix,
+        &dir.join("chaos.log"),
+    );
+    let status = p.wait_timeout(Duration::from_secs(150));
+    let log = read(&dir.join("chaos.log"));
+    assert!(status.is_some(), "exo-chaos did not finish:\n{log}");
+    let r: serde_json::Value = serde_json::from_str(&read(&json))
+        .unwrap_or_else(|e| panic!("no report ({e}):\n{log}"));
+    let f = &r["figures"];
+    let c = &r["counts"];
+    // The run did what it is for: swaps both ways and kills, every stage back.
+    assert!(c["swaps_done"].as_u64().unwrap() >= 1, "{r:#}\n{log}");
+    assert!(c["rollbacks_done"].as_u64().unwrap() >= 1, "{r:#}\n{log}");
+    assert!(f["kills"].as_u64().unwrap() >= 2, "{r:#}\n{log}");
+    assert_eq!(f["kills_back"], f["kills"], "{r:#}\n{log}");
+    assert_eq!(f["unrecovered"], 0, "{r:#}\n{log}");
+    // The safety figures.
+    assert_eq!(f["frames_lost_in_swaps"], 0, "{r:#}\n{log}");
+    assert_eq!(f["stale_assists"].as_array().unwrap().len(), 0, "{r:#}\n{log}");
+    assert_eq!(f["duplicate_acted_frames"], 0, "{r:#}\n{log}");
+    assert!(f["assists"].as_u64().unwrap() > 0, "{r:#}\n{log}");
+    assert_eq!(r["passed"], true, "{r:#}\n{log}");
+    assert!(status.unwrap().success(), "{log}");
+
+    let files: Vec<_> = bus_files(&prefix)
+        .into_iter()
+        .filter(|p| !is_persistent(p))
+        .collect();
+    assert!(files.is_empty(), "left behind: {files:?}");
+    assert!(processes_on_bus(&prefix).is_empty());
+    remove_bus_files(&prefix);
+}
