@@ -2,6 +2,8 @@
 //! `cargo build --release` into the same target directory as the tests), each test on its own
 //! iceoryx2 prefix, and check that nothing is left behind.
 
+pub mod pipelines;
+
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicU32, Ordering};
