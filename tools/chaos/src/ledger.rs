@@ -221,6 +221,21 @@ impl Ledger {
             (0u64, 0u64, 0u64, 0u64, 0u64);
         let (mut dup, mut two) = (0u64, 0u64);
         let mut ranges: Vec<LostRange> = Vec::new();
+        // An outage starts after the last frame acted on before the kill: what a dying stage
+        // had not passed on yet (it may have been starved for a while before the signal) is
+        // lost with it.
+        let outage_from: Vec<u64> = self
+            .kills
+            .iter()
+            .map(|kl| {
+                self.frames
+                    .iter()
+                    .filter(|(_, r)| r.acted > 0 && r.t_frame_ns != 0 && r.t_frame_ns < kl.t_ns)
+                    .map(|(&k, _)| k)
+                    .next_back()
+                    .unwrap_or(0)
+            })
+            .collect();
         let t_start = self.frames.get(&start).map_or(0, |r| r.t_frame_ns);
         for (&k, r) in &self.frames {
             if r.t_frame_ns == 0 || r.t_frame_ns > horizon || k < start {
@@ -241,14 +256,15 @@ impl Ledger {
                 .handovers
                 .iter()
                 .any(|&h| k + SWAP_WINDOW_FRAMES >= h && k <= h + SWAP_WINDOW_FRAMES);
-            let in_outage = self.kills.iter().any(|kl| {
-                r.t_frame_ns + 2 * FRAME_PERIOD_NS >= kl.t_ns
-                    && kl.recovered_ns.is_none_or(|t| r.t_frame_ns <= t)
+            let in_outage = self.kills.iter().zip(&outage_from).any(|(kl, &from)| {
+                k > from && kl.recovered_ns.is_none_or(|t| r.t_frame_ns <= t)
             });
-            if in_outage {
-                lost_outage += 1;
-            } else if in_swap {
+            // A swap's window first: a loss there is never excused by a kill (the chaos loop
+            // keeps kills out of swap windows).
+            if in_swap {
                 lost_swap += 1;
+            } else if in_outage {
+                lost_outage += 1;
             } else {
                 lost_other += 1;
                 let n = ranges.len();
@@ -402,6 +418,26 @@ mod tests {
         assert_eq!(f.kills_back, 1);
         // Recovered at frame 1071's event: 21 frames + 1 ms after the kill.
         assert_eq!(f.recovery_ms_max, Some(211.0));
+    }
+
+    #[test]
+    fn frames_a_starved_stage_never_passed_on_before_its_kill_are_outage() {
+        // Regression: the outage started at the kill, so the frames a stalled actuator had not
+        // acted on in the 200 ms before its kill -9 counted as "other" losses.
+        let mut l = Ledger::new();
+        for k in 1000..1100 {
+            l.frame(&frame(k, false));
+        }
+        for k in 1000..1030 {
+            l.event(&acted(k, 1, OK));
+        }
+        l.kill("actuate", 7, 1050 * 10 * MS);
+        for k in 1060..1100 {
+            l.event(&acted(k, 1, OK));
+        }
+        let f = l.figures(150 * MS, 0);
+        assert_eq!(f.frames_lost_in_outages, 30, "{f:?}");
+        assert_eq!(f.frames_lost_other, 0, "{f:?}");
     }
 
     #[test]

@@ -9,9 +9,11 @@
 //! lost across swaps, no assist came from stale data, no frame was acted on twice, and every
 //! killed stage came back and recovered.
 //!
-//! Actions never overlap: a kill waits until no swap is in progress and the last kill has
-//! recovered; a swap waits for the same. So a frame lost near a handover is the swap's fault
-//! alone.
+//! Actions never overlap: a kill waits until no swap is in progress, 1.5 s have passed since
+//! the last one settled, and the last kill has recovered; a swap waits for the same. So a
+//! frame lost within a second of a handover is the swap's fault alone, and is counted so.
+//! A crash outage runs from the last frame the actuator acted on before the kill to the
+//! recovery.
 
 mod ledger;
 
@@ -214,6 +216,8 @@ fn run(args: Args) -> Result<bool> {
     let mut swap_running = false;
     let mut cycle = 0usize;
     let mut seen_report: Option<(String, Option<u32>)> = None;
+    // No action within this long after a swap settled: its window stays the swap's alone.
+    let mut quiet_until = t0;
 
     while !shutdown.requested() && clock::now_ns() < end {
         frames.wait(Duration::from_millis(20))?;
@@ -243,6 +247,7 @@ fn run(args: Args) -> Result<bool> {
                 swap_running = !settled;
                 if settled && seen_report.as_ref() != Some(&key) {
                     seen_report = Some(key);
+                    quiet_until = now + 1_500 * MS;
                     match sw.phase.as_str() {
                         "done" => {
                             if let Some(f) = sw.from_frame {
@@ -275,6 +280,7 @@ fn run(args: Args) -> Result<bool> {
             .iter()
             .all(|s| s.state == ServiceState::Running);
         if now >= next_action
+            && now >= quiet_until
             && now < last_action
             && !swap_running
             && ledger.recovered()
