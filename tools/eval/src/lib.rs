@@ -9,7 +9,9 @@
 //!   given model evaluated on every subject's test trials;
 //! * (d) assist timing, predicted versus measured swing onset (the same
 //!   [`exo_predict::gait::GaitTracker`] on both), during walking and at the start of walking
-//!   apart ([`timing`]); with a switch column, predicted and measured versus the switch;
+//!   apart ([`timing`]); with a switch column, experiment 2: predicted and measured versus the
+//!   switch (n, mean, sd, quartiles; the Fig. 12 box plots) and the force error in the assist
+//!   windows after each predicted onset and each press ([`summary::AssistError`]);
 //! * (e) hand-written SVG figures ([`svg`]): the Fig. 7 trace of one test trial, the n- and
 //!   s-curves, per-subject bars; `metrics.json`, a per-frame CSV and `results.md` with the
 //!   paper's numbers side by side ([`report`]).

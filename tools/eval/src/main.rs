@@ -11,7 +11,9 @@ use exo_predict::gait::GaitConfig;
 /// Reproduces the paper's experiment 1: (a) error against n at s = 20 and (b) against s at
 /// n = 20 (`--sweep`), (c) error per subject and overall in N and % of body weight, (d) assist
 /// timing predicted vs measured, walking and start of walking apart, (e) the Fig. 7 trace.
-/// With an `assist_switch` column, also the switch timing of experiment 2.
+/// With an `assist_switch` column, also experiment 2: predicted and measured onsets against
+/// the switch presses (n, mean, sd, quartiles; Fig. 12 box plots in switch_timing_*.svg) and
+/// the force error in the 0.1 s assist windows after each predicted onset and each press.
 ///
 /// Without --model, one model per subject is trained (8 trials train, 2 test). With --model,
 /// that model replaces them, evaluated on every subject's 2 test trials; with --model and no

@@ -7,7 +7,10 @@
 //!   `<cell>_measured` and `<cell>_predicted` (N) per cell, `swing_onset_measured` and
 //!   `swing_onset_predicted` (bit 1 left, bit 2 right) and `assist_switch` when present;
 //! * `trace.svg` (Fig. 7), `n_curve.svg` and `s_curve.svg` (with a sweep), `subject_mae.svg`
-//!   and `subject_timing.svg`.
+//!   and `subject_timing.svg`;
+//! * with an `assist_switch` column, the paper's Fig. 12: `switch_timing_walking.svg` and
+//!   `switch_timing_start.svg`, box plots per subject and for all of them of predicted −
+//!   measured, predicted − switch and measured − switch.
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -15,8 +18,8 @@ use std::path::Path;
 use exo_shared::payload::event;
 
 use crate::experiment::{Report, SweepPoint};
-use crate::svg::{self, Chart, RefLine, Series};
-use crate::timing::{TimingStats, TrialTiming};
+use crate::svg::{self, BoxChart, BoxSeries, Chart, RefLine, Series};
+use crate::timing::{SwitchDiffs, TimingStats, TrialTiming, switch_diffs};
 use crate::trace::TrialRun;
 use crate::{EvalError, paper};
 
@@ -87,6 +90,21 @@ pub fn write_all(
         &svg::bar_chart(&timing_chart),
         &mut files,
     )?;
+    if report.dataset.switch_column {
+        let (walking, start) = switch_charts(report, runs, timings);
+        write(
+            dir,
+            "switch_timing_walking.svg",
+            &svg::box_chart(&walking),
+            &mut files,
+        )?;
+        write(
+            dir,
+            "switch_timing_start.svg",
+            &svg::box_chart(&start),
+            &mut files,
+        )?;
+    }
     files.push("results.md".into());
     files.push("metrics.json".into());
     report.files = files.clone();
@@ -298,6 +316,108 @@ fn subject_charts(report: &Report) -> (Chart, Chart) {
     (mae, timing)
 }
 
+/// Box fills of the Fig. 12 comparisons: the paper's dark grey (predicted − measured) and light
+/// grey (predicted − switch), and white for measured − switch.
+const BOX_FILLS: [&str; 3] = ["#666666", "#c8c8c8", "#ffffff"];
+
+/// The Fig. 12 box plots, walking and start of walking: per subject and all subjects pooled.
+fn switch_charts(
+    report: &Report,
+    runs: &[TrialRun],
+    timings: &[TrialTiming],
+) -> (BoxChart, BoxChart) {
+    let subjects = &report.dataset.subjects;
+    let mut groups: Vec<(String, SwitchDiffs)> = subjects
+        .iter()
+        .filter_map(|id| {
+            let t: Vec<&TrialTiming> = runs
+                .iter()
+                .zip(timings)
+                .filter(|(r, _)| &r.subject == id)
+                .map(|(_, t)| t)
+                .collect();
+            (!t.is_empty()).then(|| (id.clone(), switch_diffs(t)))
+        })
+        .collect();
+    groups.push(("all".into(), switch_diffs(timings)));
+    let chart = |start: bool| {
+        let pick = |f: fn(&SwitchDiffs) -> &crate::timing::Diffs| {
+            groups
+                .iter()
+                .map(|(_, d)| {
+                    let d = f(d);
+                    if start {
+                        d.start.clone()
+                    } else {
+                        d.walking.clone()
+                    }
+                })
+                .collect::<Vec<_>>()
+        };
+        BoxChart {
+            title: format!(
+                "Assist timing differences {} (Fig. 12{})",
+                if start {
+                    "at the start of walking"
+                } else {
+                    "while walking"
+                },
+                if start { "b" } else { "a" }
+            ),
+            x_label: "subject (the number of values under each box)".into(),
+            y_label: "Δt (s), positive: the onset comes later".into(),
+            categories: groups.iter().map(|(c, _)| c.clone()).collect(),
+            series: vec![
+                BoxSeries {
+                    name: "predicted − measured onset".into(),
+                    fill: BOX_FILLS[0],
+                    values: pick(|d| &d.predicted_measured),
+                },
+                BoxSeries {
+                    name: "predicted onset − switch".into(),
+                    fill: BOX_FILLS[1],
+                    values: pick(|d| &d.predicted_switch),
+                },
+                BoxSeries {
+                    name: "measured onset − switch".into(),
+                    fill: BOX_FILLS[2],
+                    values: pick(|d| &d.measured_switch),
+                },
+            ],
+        }
+    };
+    (chart(false), chart(true))
+}
+
+/// A row of the experiment 2 table: n, mean, sd, quartiles, mean |Δt|, missed.
+fn dist_row(name: &str, t: &TimingStats, paper: &str) -> String {
+    format!(
+        "| {name} | {} | {} | {} | {} | {} | {} | {} | {} | {paper} |\n",
+        t.matched,
+        opt(t.mean_s, 3),
+        opt(t.sd_s, 3),
+        opt(t.q1_s, 3),
+        opt(t.median_s, 3),
+        opt(t.q3_s, 3),
+        opt(t.mean_abs_s, 3),
+        t.missed
+    )
+}
+
+const DIST_HEADER: &str = "| Δt | n | mean (s) | sd (s) | q1 (s) | median (s) | q3 (s) | mean \\|Δt\\| (s) | unmatched | paper mean \\|Δt\\| (s) |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n";
+
+fn window_row(name: &str, w: &crate::summary::WindowError) -> String {
+    format!(
+        "| {name} | {} | {} | {} | {} | {} | {} |\n",
+        w.windows,
+        w.frames,
+        opt(w.mae_n, 1),
+        opt(w.mae_pct_bw, 2),
+        w.outside_frames,
+        opt(w.outside_mae_n, 1)
+    )
+}
+
 fn opt(v: Option<f64>, digits: usize) -> String {
     match v {
         Some(v) if v.is_finite() => format!("{v:.digits$}"),
@@ -374,7 +494,16 @@ pub fn markdown(r: &Report) -> String {
     let ev = &r.evaluation;
     let o = &ev.overall;
     let mut md = String::with_capacity(16 * 1024);
-    let _ = writeln!(md, "# Experiment 1 on `{}`\n", r.dataset.path);
+    let _ = writeln!(
+        md,
+        "# {} on `{}`\n",
+        if r.dataset.switch_column {
+            "Experiment 1 and the switch timing of experiment 2"
+        } else {
+            "Experiment 1"
+        },
+        r.dataset.path
+    );
     let _ = writeln!(
         md,
         "Written by {}{} in {:.0} s ({} job{}){}.\n",
@@ -601,47 +730,90 @@ pub fn markdown(r: &Report) -> String {
 
     // switch
     if let Some(sw) = &o.switch {
-        md.push_str("## Switch timing (experiment 2)\n\n");
+        md.push_str("## Switch timing (experiment 2, Fig. 12)\n\n");
         let _ = writeln!(
             md,
             "{} presses of `assist_switch` (rising edges). Each press takes the nearest predicted and the nearest measured \
              swing onset (either foot) within ±{:.1} s; a press is at the start of walking when it is the first after a \
-             pause of at least {:.1} s with both feet in stance. Δt = onset − press (positive: the onset comes after the \
-             press). The paper: predicted − measured about 0.05 s while walking and 0.08 s at the start, predicted − \
-             switch larger (no number given).\n",
+             pause of at least {:.1} s with both feet in stance. Δt = onset − reference (positive: the onset comes after the \
+             press, or after the measured onset); n counts the matched references, *unmatched* the references with no \
+             onset within the window. The paper: predicted − measured about 0.05 s while walking and 0.08 s at the start; \
+             predicted − switch larger, because the wearers press ahead of the swing to make up for the exoskeleton's \
+             delay (no number given).\n",
             sw.presses, r.settings.match_window_s, r.settings.start_pause_s
         );
-        md.push_str(TIMING_HEADER);
-        md.push_str(&timing_row(
+        md.push_str(DIST_HEADER);
+        md.push_str(&dist_row(
             "predicted − measured, walking",
             &o.walking,
             &paper::EXP2_TIMING_WALKING_S.to_string(),
         ));
-        md.push_str(&timing_row(
+        md.push_str(&dist_row(
             "predicted − measured, start",
             &o.start,
             &paper::EXP2_TIMING_START_S.to_string(),
         ));
-        md.push_str(&timing_row(
+        md.push_str(&dist_row(
             "predicted − switch, walking",
             &sw.predicted_walking,
             "–",
         ));
-        md.push_str(&timing_row(
+        md.push_str(&dist_row(
             "predicted − switch, start",
             &sw.predicted_start,
             "–",
         ));
-        md.push_str(&timing_row(
+        md.push_str(&dist_row(
             "measured − switch, walking",
             &sw.measured_walking,
             "–",
         ));
-        md.push_str(&timing_row(
+        md.push_str(&dist_row(
             "measured − switch, start",
             &sw.measured_start,
             "–",
         ));
+        md.push_str(
+            "\nBoxes: quartiles and median, whiskers to the furthest value within 1.5 IQR, dots beyond, crosses the mean; \
+             dark grey predicted − measured, light grey predicted − switch (the paper's two), white measured − switch.\n\n\
+             ![switch timing while walking](switch_timing_walking.svg)\n\n![switch timing at the start](switch_timing_start.svg)\n\n",
+        );
+        md.push_str("Per subject, mean Δt (s):\n\n| subject | presses | predicted − switch, walking | predicted − switch, start | measured − switch, walking | measured − switch, start |\n|---|---:|---:|---:|---:|---:|\n");
+        for s in &ev.subjects {
+            if let Some(x) = &s.scores.switch {
+                let _ = writeln!(
+                    md,
+                    "| {} | {} | {} | {} | {} | {} |",
+                    s.subject,
+                    x.presses,
+                    opt(x.predicted_walking.mean_s, 3),
+                    opt(x.predicted_start.mean_s, 3),
+                    opt(x.measured_walking.mean_s, 3),
+                    opt(x.measured_start.mean_s, 3)
+                );
+            }
+        }
+        let a = &o.assist;
+        let _ = writeln!(
+            md,
+            "\n### Prediction error while the exoskeleton assists\n\n\
+             The motor turns for {:.1} s from each assist instant (the paper's 0.1 s rotation). An assist window is the \
+             {} frames from a trigger: each predicted swing onset (the controller's assists) or each switch press (switch \
+             control). The error is the mean absolute error over every cell of the frames inside at least one window, next \
+             to the frames outside every window; all test frames: {:.1} N ({}). The paper reports 40.3 N overall while \
+             assisted (27.3–62.0 N per subject) against 33.9 N without the exoskeleton.\n",
+            a.window_s,
+            (a.window_s * exo_shared::dataset::FRAME_RATE_HZ).round(),
+            o.mae_n,
+            o.mae_pct_bw
+                .map(|v| format!("{v:.2} % BW"))
+                .unwrap_or_else(|| "no body mass".into())
+        );
+        md.push_str("| windows from | windows | frames inside | MAE inside (N) | MAE inside (% BW) | frames outside | MAE outside (N) |\n|---|---:|---:|---:|---:|---:|---:|\n");
+        md.push_str(&window_row("predicted swing onset", &a.predicted_onset));
+        if let Some(w) = &a.switch {
+            md.push_str(&window_row("switch press", w));
+        }
         md.push('\n');
     }
 

@@ -5,6 +5,14 @@
 //! The error of a frame is the mean over its cells of |predicted − measured|; percentages divide
 //! each frame's error by its subject's body weight (`body_mass_kg · g` from `dataset.toml`), so
 //! the pooled percentage weighs subjects by their test frames, like the pooled N figure.
+//!
+//! **Error while the exoskeleton assists** ([`AssistError`]): the paper's controller turns the
+//! motor for 0.1 s from the assist instant ([`ASSIST_FRAMES`]). An *assist window* is the
+//! frames `[i, i + 10)` from a trigger at evaluated frame `i`: every predicted swing onset
+//! (either foot: the controller's assist), and apart from that every switch press (the switch
+//! control of experiment 2). The window error is the mean absolute error of the frames inside
+//! at least one window (overlapping windows count a frame once), next to the error of the
+//! frames outside every window; a window is cut at the end of the run.
 
 use serde::Serialize;
 
@@ -23,6 +31,112 @@ pub struct SwitchResult {
     pub measured_start: TimingStats,
 }
 
+/// Frames the motor turns after an assist instant: the paper's "rotate the motor 0.1 s at the
+/// assisting timing" at 100 Hz.
+pub const ASSIST_FRAMES: usize = 10;
+
+/// The force error inside and outside the assist windows of one kind of trigger.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct WindowError {
+    /// Triggers that opened a window.
+    pub windows: usize,
+    /// Frames inside at least one window.
+    pub frames: usize,
+    /// Mean absolute error over those frames and every cell, N.
+    pub mae_n: Option<f64>,
+    /// ... in % of body weight (None if a subject has no body mass).
+    pub mae_pct_bw: Option<f64>,
+    /// Frames outside every window and their mean absolute error, N.
+    pub outside_frames: usize,
+    pub outside_mae_n: Option<f64>,
+}
+
+/// The force prediction error while the exoskeleton assists (see the module docs).
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct AssistError {
+    /// Length of a window, s.
+    pub window_s: f64,
+    /// Windows from each predicted swing onset.
+    pub predicted_onset: WindowError,
+    /// Windows from each switch press, when the trials have the column.
+    pub switch: Option<WindowError>,
+}
+
+/// The error inside and outside the windows of `triggers[r]` (evaluated frames of `runs[r]`).
+pub fn window_error(runs: &[&TrialRun], triggers: &[Vec<usize>], len: usize) -> WindowError {
+    let mut w = WindowError::default();
+    let (mut sum_in, mut pct_in, mut sum_out) = (0f64, 0f64, 0f64);
+    let mut have_bw = true;
+    for (r, trig) in runs.iter().zip(triggers) {
+        let k = r.n_cells().max(1);
+        let n = r.frames();
+        let mut inside = vec![false; n];
+        for &i in trig {
+            if i < n {
+                inside[i..(i + len).min(n)].fill(true);
+                w.windows += 1;
+            }
+        }
+        let bw = r.body_weight_n();
+        for (i, &is_in) in inside.iter().enumerate() {
+            let m = &r.measured[i * k..(i + 1) * k];
+            let p = &r.predicted[i * k..(i + 1) * k];
+            let e = m
+                .iter()
+                .zip(p)
+                .map(|(m, p)| (p - m).abs() as f64)
+                .sum::<f64>()
+                / k as f64;
+            if is_in {
+                sum_in += e;
+                w.frames += 1;
+                match bw {
+                    Some(bw) => pct_in += e / bw * 100.0,
+                    None => have_bw = false,
+                }
+            } else {
+                sum_out += e;
+                w.outside_frames += 1;
+            }
+        }
+    }
+    w.mae_n = (w.frames > 0).then(|| sum_in / w.frames as f64);
+    w.mae_pct_bw = (w.frames > 0 && have_bw).then(|| pct_in / w.frames as f64);
+    w.outside_mae_n = (w.outside_frames > 0).then(|| sum_out / w.outside_frames as f64);
+    w
+}
+
+/// The assist-window errors of these runs with their timings (same order).
+pub fn assist_error(runs: &[&TrialRun], timings: &[&TrialTiming]) -> AssistError {
+    let onsets = exo_shared::payload::event::SWING_ONSET_LEFT
+        | exo_shared::payload::event::SWING_ONSET_RIGHT;
+    let predicted: Vec<Vec<usize>> = runs
+        .iter()
+        .map(|r| {
+            (0..r.frames())
+                .filter(|&i| r.events_predicted[i] & onsets != 0)
+                .collect()
+        })
+        .collect();
+    let switch = timings.iter().any(|t| t.switch.is_some()).then(|| {
+        let (sr, st): (Vec<&TrialRun>, Vec<Vec<usize>>) = runs
+            .iter()
+            .zip(timings)
+            .filter_map(|(r, t)| {
+                t.switch
+                    .as_ref()
+                    .map(|p| (*r, p.iter().map(|p| p.frame).collect()))
+            })
+            .unzip();
+        window_error(&sr, &st, ASSIST_FRAMES)
+    });
+    AssistError {
+        window_s: ASSIST_FRAMES as f64 / exo_shared::dataset::FRAME_RATE_HZ,
+        predicted_onset: window_error(runs, &predicted, ASSIST_FRAMES),
+        switch,
+    }
+}
+
 /// Errors and timing of a set of trials.
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct Scores {
@@ -39,6 +153,8 @@ pub struct Scores {
     /// Predicted onsets with no measured one.
     pub spurious: usize,
     pub switch: Option<SwitchResult>,
+    /// The error while the exoskeleton assists.
+    pub assist: AssistError,
 }
 
 /// One subject's scores.
@@ -131,6 +247,7 @@ pub fn scores(runs: &[&TrialRun], timings: &[&TrialTiming]) -> Scores {
         start,
         spurious: timings.iter().map(|t| t.spurious).sum(),
         switch,
+        assist: assist_error(runs, timings),
     }
 }
 
@@ -233,5 +350,52 @@ mod tests {
         let e = evaluate(&runs, &t);
         assert!(e.overall.mae_pct_bw.is_none());
         assert!(e.subjects[1].scores.mae_pct_bw.is_some());
+        // no predicted onset, no switch column: no window, every frame outside
+        let a = &e.overall.assist;
+        assert_eq!(
+            (a.predicted_onset.windows, a.predicted_onset.frames),
+            (0, 0)
+        );
+        assert_eq!(a.predicted_onset.outside_frames, 20);
+        assert!(a.predicted_onset.mae_n.is_none() && a.switch.is_none());
+    }
+
+    #[test]
+    fn assist_windows_pick_the_frames_after_each_trigger() {
+        let g = exo_predict::gait::G as f64;
+        // error 50 N in frames 20..30 and 95..100, 2 N elsewhere
+        let mut r = run("a", Some(100.0 / g), 2.0, 100);
+        for i in (20..30).chain(95..100) {
+            r.predicted[2 * i] = 150.0;
+            r.predicted[2 * i + 1] = 50.0;
+        }
+        // predicted onsets at 20 and 25 (overlapping windows) and 95 (cut at the end)
+        for i in [20, 25, 95] {
+            r.events_predicted[i] = exo_shared::payload::event::SWING_ONSET_LEFT;
+        }
+        let w = window_error(&[&r], &[vec![20, 95]], ASSIST_FRAMES);
+        assert_eq!((w.windows, w.frames, w.outside_frames), (2, 15, 85));
+        assert!((w.mae_n.unwrap() - 50.0).abs() < 1e-9);
+        assert!((w.mae_pct_bw.unwrap() - 50.0).abs() < 1e-9); // 50 N of 100 N
+        assert!((w.outside_mae_n.unwrap() - 2.0).abs() < 1e-9);
+        // a press two frames late: frames 22..32, of which 8 at 50 N and 2 at 2 N
+        let mut t = TrialTiming {
+            switch: Some(vec![crate::timing::SwitchPress {
+                frame: 22,
+                start: false,
+                predicted_dt_s: None,
+                measured_dt_s: None,
+            }]),
+            ..TrialTiming::default()
+        };
+        let a = assist_error(&[&r], &[&t]);
+        assert_eq!(a.window_s, 0.1);
+        assert_eq!(a.predicted_onset.windows, 3);
+        assert_eq!(a.predicted_onset.frames, 20); // 20..35 and 95..100
+        let sw = a.switch.unwrap();
+        assert_eq!((sw.windows, sw.frames), (1, 10));
+        assert!((sw.mae_n.unwrap() - (8.0 * 50.0 + 2.0 * 2.0) / 10.0).abs() < 1e-9);
+        t.switch = None;
+        assert!(assist_error(&[&r], &[&t]).switch.is_none());
     }
 }

@@ -6,14 +6,17 @@
 //!   every cell of one trial, with the measured (black, dashed) and predicted (red) assist
 //!   timings of the cell's foot as vertical lines, and switch presses (blue) when present;
 //! * [`line_chart`]: the n- and s-curves (categorical x axis, one polyline per series);
-//! * [`bar_chart`]: grouped bars per subject with reference lines and an optional band.
+//! * [`bar_chart`]: grouped bars per subject with reference lines and an optional band;
+//! * [`box_chart`]: the paper's Fig. 12: grouped box plots of signed time differences per
+//!   subject (Tukey boxes: quartiles, median, whiskers to the furthest value within 1.5 IQR,
+//!   outliers as dots, the mean as a cross).
 
 use std::fmt::Write as _;
 
 use exo_predict::model::parse_cell_name;
 use exo_shared::payload::event;
 
-use crate::timing::{TrialTiming, presses};
+use crate::timing::{TrialTiming, presses, quantile};
 use crate::trace::TrialRun;
 
 const MEASURED: &str = "#1f5fa8";
@@ -176,6 +179,8 @@ fn header(out: &mut String, w: f64, h: f64, title: &str) {
 enum Key<'a> {
     Line(Option<&'a str>),
     Bar,
+    /// A filled swatch with an outline (box plots: a white box stays visible).
+    Boxed,
     /// A hollow marker (isolated reference points).
     Marker,
 }
@@ -188,6 +193,13 @@ fn legend(out: &mut String, x: f64, y: f64, items: &[(&str, &str, Key)]) {
                 let _ = write!(
                     out,
                     r#"<rect x="{x:.1}" y="{:.1}" width="14" height="9" fill="{color}"/>"#,
+                    y - 8.0
+                );
+            }
+            Key::Boxed => {
+                let _ = write!(
+                    out,
+                    r##"<rect x="{x:.1}" y="{:.1}" width="14" height="9" fill="{color}" stroke="#222" stroke-width="0.8"/>"##,
                     y - 8.0
                 );
             }
@@ -587,6 +599,172 @@ pub fn bar_chart(ch: &Chart) -> String {
     out
 }
 
+/// One series of a box chart: the values of each category.
+#[derive(Debug, Clone)]
+pub struct BoxSeries {
+    pub name: String,
+    pub fill: &'static str,
+    pub values: Vec<Vec<f64>>,
+}
+
+/// Grouped box plots over categories.
+#[derive(Debug, Clone)]
+pub struct BoxChart {
+    pub title: String,
+    pub x_label: String,
+    pub y_label: String,
+    pub categories: Vec<String>,
+    pub series: Vec<BoxSeries>,
+}
+
+/// Tukey box of a sample: (q1, median, q3, lower whisker, upper whisker, mean, outliers).
+pub type BoxStats = (f64, f64, f64, f64, f64, f64, Vec<f64>);
+
+/// The Tukey box of `values` (None when empty).
+pub fn box_stats(values: &[f64]) -> Option<BoxStats> {
+    let mut v: Vec<f64> = values.iter().copied().filter(|x| x.is_finite()).collect();
+    v.sort_by(f64::total_cmp);
+    let (q1, med, q3) = (quantile(&v, 0.25)?, quantile(&v, 0.5)?, quantile(&v, 0.75)?);
+    let iqr = q3 - q1;
+    let (lo_f, hi_f) = (q1 - 1.5 * iqr, q3 + 1.5 * iqr);
+    let inside: Vec<f64> = v
+        .iter()
+        .copied()
+        .filter(|x| *x >= lo_f && *x <= hi_f)
+        .collect();
+    let lo = inside.first().copied().unwrap_or(q1).min(q1);
+    let hi = inside.last().copied().unwrap_or(q3).max(q3);
+    let outliers = v
+        .iter()
+        .copied()
+        .filter(|x| *x < lo_f || *x > hi_f)
+        .collect();
+    let mean = v.iter().sum::<f64>() / v.len() as f64;
+    Some((q1, med, q3, lo, hi, mean, outliers))
+}
+
+/// Grouped Tukey box plots with a zero line and the number of values under each box.
+pub fn box_chart(ch: &BoxChart) -> String {
+    const W: f64 = 900.0;
+    const H: f64 = 400.0;
+    let (pw, ph) = (W - CL - CR, H - CT - CB - 14.0);
+    let (mut lo, mut hi) = (0f64, 0f64);
+    for s in &ch.series {
+        for x in s.values.iter().flatten().filter(|x| x.is_finite()) {
+            lo = lo.min(*x);
+            hi = hi.max(*x);
+        }
+    }
+    let (lo, hi, step) = tight_axis(lo, hi, 6.0);
+    let mut out = String::with_capacity(32 * 1024);
+    header(&mut out, W, H, &ch.title);
+    y_grid(&mut out, CL, pw, CT, ph, lo, hi, step);
+    let ys = |v: f64| CT + ph - (v - lo) / (hi - lo) * ph;
+    let _ = writeln!(
+        out,
+        r##"<line x1="{CL}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="#000" stroke-width="0.9"/>"##,
+        ys(0.0),
+        CL + pw,
+        ys(0.0)
+    );
+    let _ = writeln!(
+        out,
+        r##"<rect x="{CL}" y="{CT}" width="{pw:.1}" height="{ph:.1}" fill="none" stroke="#444" stroke-width="0.8"/>"##
+    );
+    let m = ch.categories.len().max(1);
+    let group = pw / m as f64;
+    let ns = ch.series.len().max(1);
+    let bw = group * 0.8 / ns as f64;
+    for (i, c) in ch.categories.iter().enumerate() {
+        let _ = writeln!(
+            out,
+            r#"<text x="{:.1}" y="{:.1}" text-anchor="middle">{}</text>"#,
+            CL + group * (i as f64 + 0.5),
+            CT + ph + 28.0,
+            esc(c)
+        );
+    }
+    for (si, s) in ch.series.iter().enumerate() {
+        for (i, vals) in s.values.iter().enumerate() {
+            let x = CL + group * (i as f64 + 0.1) + si as f64 * bw;
+            let cx = x + bw / 2.0;
+            let _ = writeln!(
+                out,
+                r##"<text x="{cx:.1}" y="{:.1}" text-anchor="middle" font-size="8" fill="#666">{}</text>"##,
+                CT + ph + 12.0,
+                vals.len()
+            );
+            let Some((q1, med, q3, wlo, whi, mean, outliers)) = box_stats(vals) else {
+                continue;
+            };
+            let bx = x + bw * 0.12;
+            let bwid = (bw * 0.76).max(1.0);
+            let _ = writeln!(
+                out,
+                r##"<line x1="{cx:.1}" y1="{:.1}" x2="{cx:.1}" y2="{:.1}" stroke="#222" stroke-width="0.9"/><line x1="{:.1}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="#222" stroke-width="0.9"/><line x1="{:.1}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="#222" stroke-width="0.9"/>"##,
+                ys(whi),
+                ys(wlo),
+                cx - bwid / 4.0,
+                ys(whi),
+                cx + bwid / 4.0,
+                ys(whi),
+                cx - bwid / 4.0,
+                ys(wlo),
+                cx + bwid / 4.0,
+                ys(wlo)
+            );
+            let _ = writeln!(
+                out,
+                r##"<rect x="{bx:.1}" y="{:.1}" width="{bwid:.1}" height="{:.1}" fill="{}" stroke="#222" stroke-width="0.9"/><line x1="{bx:.1}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="#000" stroke-width="1.6"/>"##,
+                ys(q3),
+                (ys(q1) - ys(q3)).max(0.8),
+                s.fill,
+                ys(med),
+                bx + bwid,
+                ys(med)
+            );
+            let (my, d) = (ys(mean), (bwid / 5.0).clamp(1.5, 3.5));
+            let _ = writeln!(
+                out,
+                r##"<path d="M{:.1},{:.1}L{:.1},{:.1}M{:.1},{:.1}L{:.1},{:.1}" stroke="#b00" stroke-width="1.1"/>"##,
+                cx - d,
+                my - d,
+                cx + d,
+                my + d,
+                cx - d,
+                my + d,
+                cx + d,
+                my - d
+            );
+            for o in outliers {
+                let _ = writeln!(
+                    out,
+                    r##"<circle cx="{cx:.1}" cy="{:.1}" r="1.8" fill="none" stroke="#222" stroke-width="0.8"/>"##,
+                    ys(o)
+                );
+            }
+        }
+    }
+    let _ = writeln!(
+        out,
+        r#"<text x="{:.1}" y="{:.1}" text-anchor="middle">{}</text><text transform="translate(16,{:.1}) rotate(-90)" text-anchor="middle">{}</text>"#,
+        CL + pw / 2.0,
+        H - 12.0,
+        esc(&ch.x_label),
+        CT + ph / 2.0,
+        esc(&ch.y_label)
+    );
+    let mut items: Vec<(&str, &str, Key)> = ch
+        .series
+        .iter()
+        .map(|s| (s.name.as_str(), s.fill, Key::Boxed))
+        .collect();
+    items.push(("mean", "#b00", Key::Line(None)));
+    legend(&mut out, CL, 42.0, &items);
+    out.push_str("</svg>\n");
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -654,6 +832,44 @@ mod tests {
         c.band = None;
         assert_well_formed(&line_chart(&c));
         assert_well_formed(&bar_chart(&c));
+    }
+
+    #[test]
+    fn box_plots_follow_tukey() {
+        // 1..=9 and an outlier at 40: q1 3, median 5.5... with 10 values
+        let mut v: Vec<f64> = (1..=9).map(|x| x as f64).collect();
+        v.push(40.0);
+        let (q1, med, q3, lo, hi, mean, out) = box_stats(&v).unwrap();
+        assert_eq!((q1, med, q3), (3.25, 5.5, 7.75));
+        assert_eq!((lo, hi), (1.0, 9.0));
+        assert_eq!(out, [40.0]);
+        assert!((mean - 8.5).abs() < 1e-12);
+        assert!(box_stats(&[]).is_none());
+        let ch = BoxChart {
+            title: "Δt <walking>".into(),
+            x_label: "subject".into(),
+            y_label: "s".into(),
+            categories: vec!["s01".into(), "all".into()],
+            series: vec![
+                BoxSeries {
+                    name: "predicted − measured".into(),
+                    fill: "#555",
+                    values: vec![v.clone(), vec![]],
+                },
+                BoxSeries {
+                    name: "predicted − switch".into(),
+                    fill: "#ccc",
+                    values: vec![vec![-0.1, 0.2], vec![0.05]],
+                },
+            ],
+        };
+        let svg = box_chart(&ch);
+        assert_well_formed(&svg);
+        assert!(svg.contains("Δt &lt;walking&gt;"));
+        // 3 boxes (the empty sample has none) + background + frame + 2 legend swatches
+        assert_eq!(svg.matches("<rect").count(), 3 + 2 + 2);
+        assert_eq!(svg.matches("<circle").count(), 1); // the outlier
+        assert!(svg.contains(">10</text>") && svg.contains(">0</text>"));
     }
 
     #[test]

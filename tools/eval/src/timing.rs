@@ -12,6 +12,11 @@
 //! * **Switch** (experiment 2): a press is a rising edge of `assist_switch`; it is classified the
 //!   same way (the first press after such a pause is a start) and matched, with the same
 //!   matcher, to the nearest predicted and to the nearest measured onset of either foot.
+//!   [`switch_diffs`] collects the three comparisons of the paper's Fig. 12 (predicted −
+//!   measured, predicted − switch, measured − switch), walking and start apart.
+//! * **Statistics** ([`stats`]): n, mean and mean |Δt|, the sample standard deviation (n − 1),
+//!   the quartiles of the signed Δt by linear interpolation between order statistics
+//!   ([`quantile`], R's type 7), and |Δt| percentiles.
 
 use exo_shared::payload::{FEET, event, phase};
 pub use exo_train::eval::MATCH_FRAMES;
@@ -191,34 +196,113 @@ pub fn trial_timing(run: &TrialRun) -> TrialTiming {
 pub struct TimingStats {
     /// Reference events (measured onsets or switch presses).
     pub events: usize,
-    /// ... with a counterpart within ±0.3 s.
+    /// ... with a counterpart within ±0.3 s (the n of the statistics below).
     pub matched: usize,
     pub missed: usize,
     /// Mean |Δt|, s.
     pub mean_abs_s: Option<f64>,
     /// Mean Δt, s (negative: the predicted event comes first).
     pub mean_s: Option<f64>,
+    /// Sample standard deviation of Δt (n − 1 in the denominator), s; None below 2 values.
+    pub sd_s: Option<f64>,
+    /// Quartiles of the signed Δt (linear interpolation between order statistics), s.
+    pub q1_s: Option<f64>,
+    pub median_s: Option<f64>,
+    pub q3_s: Option<f64>,
     pub median_abs_s: Option<f64>,
     pub p90_abs_s: Option<f64>,
     pub max_abs_s: Option<f64>,
+}
+
+/// The `p`-quantile (0..=1) of ascending `sorted` values, linear between order statistics
+/// (position `(len − 1)·p`, R's type 7); None when empty.
+pub fn quantile(sorted: &[f64], p: f64) -> Option<f64> {
+    let (first, last) = (sorted.first()?, sorted.last()?);
+    let pos = (sorted.len() - 1) as f64 * p.clamp(0.0, 1.0);
+    let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
+    let v = sorted[lo] + (sorted[hi] - sorted[lo]) * (pos - lo as f64);
+    Some(v.clamp(*first, *last))
 }
 
 /// Statistics of the matched differences `diffs` (s) plus `missed` unmatched events.
 pub fn stats(diffs: &[f64], missed: usize) -> TimingStats {
     let mut abs: Vec<f64> = diffs.iter().map(|d| d.abs()).collect();
     abs.sort_by(f64::total_cmp);
+    let mut signed = diffs.to_vec();
+    signed.sort_by(f64::total_cmp);
     let m = diffs.len();
     let q = |p: f64| (m > 0).then(|| abs[((m - 1) as f64 * p).round() as usize]);
+    let mean = (m > 0).then(|| diffs.iter().sum::<f64>() / m as f64);
+    let sd = mean
+        .filter(|_| m > 1)
+        .map(|mu| (diffs.iter().map(|d| (d - mu) * (d - mu)).sum::<f64>() / (m - 1) as f64).sqrt());
     TimingStats {
         events: m + missed,
         matched: m,
         missed,
         mean_abs_s: (m > 0).then(|| abs.iter().sum::<f64>() / m as f64),
-        mean_s: (m > 0).then(|| diffs.iter().sum::<f64>() / m as f64),
+        mean_s: mean,
+        sd_s: sd,
+        q1_s: quantile(&signed, 0.25),
+        median_s: quantile(&signed, 0.5),
+        q3_s: quantile(&signed, 0.75),
         median_abs_s: q(0.5),
         p90_abs_s: q(0.9),
         max_abs_s: abs.last().copied(),
     }
+}
+
+/// The signed differences of one comparison, walking and start of walking apart, for box
+/// plots and statistics.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Diffs {
+    pub walking: Vec<f64>,
+    pub start: Vec<f64>,
+    /// Reference events without a counterpart, walking and start.
+    pub missed: (usize, usize),
+}
+
+impl Diffs {
+    fn push(&mut self, start: bool, d: Option<f64>) {
+        match (start, d) {
+            (false, Some(d)) => self.walking.push(d),
+            (true, Some(d)) => self.start.push(d),
+            (false, None) => self.missed.0 += 1,
+            (true, None) => self.missed.1 += 1,
+        }
+    }
+    /// Walking and start statistics.
+    pub fn stats(&self) -> (TimingStats, TimingStats) {
+        (
+            stats(&self.walking, self.missed.0),
+            stats(&self.start, self.missed.1),
+        )
+    }
+}
+
+/// The three comparisons of experiment 2 (the paper's Fig. 12), each Δt = onset − reference:
+/// predicted − measured onset (per measured onset), predicted onset − switch press and measured
+/// onset − switch press (per press).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SwitchDiffs {
+    pub predicted_measured: Diffs,
+    pub predicted_switch: Diffs,
+    pub measured_switch: Diffs,
+}
+
+/// The differences of these timings (presses only from timings with a switch column).
+pub fn switch_diffs<'a>(timings: impl IntoIterator<Item = &'a TrialTiming>) -> SwitchDiffs {
+    let mut d = SwitchDiffs::default();
+    for t in timings {
+        for o in &t.onsets {
+            d.predicted_measured.push(o.start, o.dt_s);
+        }
+        for p in t.switch.iter().flatten() {
+            d.predicted_switch.push(p.start, p.predicted_dt_s);
+            d.measured_switch.push(p.start, p.measured_dt_s);
+        }
+    }
+    d
 }
 
 /// Walking and start-of-walking statistics of onset pairs.
@@ -342,6 +426,104 @@ mod tests {
         let mut p = vec![[phase::UNKNOWN; FEET]; 200];
         p.push(sw);
         assert_eq!(start_flags(&p, &[200, 999], 100), [false, false]);
+    }
+
+    #[test]
+    fn a_known_switch_offset_is_recovered() {
+        // two bouts; the wearer presses 10 or 14 frames (alternately) before every measured
+        // onset and holds 5 frames; the prediction is the measured events 3 frames late
+        let mut f = Vec::new();
+        stand(150, &mut f);
+        walk(4, &mut f);
+        stand(150, &mut f);
+        walk(3, &mut f);
+        let (phases, onsets) = phases_and_onsets(&f);
+        let mut tr = GaitTracker::new(&GaitConfig::default()).unwrap();
+        let events: Vec<u32> = f.iter().map(|x| tr.update(x, ALL).1).collect();
+        let mut predicted = vec![0u32; f.len()];
+        for (i, &e) in events.iter().enumerate().take(f.len() - 3) {
+            predicted[i + 3] |= e;
+        }
+        let mut switch = vec![0u8; f.len()];
+        let lead: Vec<usize> = (0..onsets.len()).map(|k| 10 + 4 * (k % 2)).collect();
+        for (&o, &l) in onsets.iter().zip(&lead) {
+            switch[o - l..o - l + 5].fill(1);
+        }
+        let run = TrialRun {
+            subject: "s01".into(),
+            trial: "t01".into(),
+            random: false,
+            body_mass_kg: None,
+            first: 0,
+            n: 1,
+            s: 0,
+            t: (0..f.len()).map(|i| i as f64 * 0.01).collect(),
+            cells: vec![],
+            measured: vec![],
+            predicted: vec![],
+            phases_measured: phases,
+            events_measured: events,
+            events_predicted: predicted,
+            switch: Some(switch),
+        };
+        let tt = trial_timing(&run);
+        let d = switch_diffs([&tt]);
+        // the truth, per onset: measured − switch = lead, predicted − switch = lead + 0.03
+        let truth: Vec<f64> = lead.iter().map(|&l| l as f64 * 0.01).collect();
+        let starts = start_flags(&run.phases_measured, &onsets, PAUSE_FRAMES);
+        assert_eq!(starts.iter().filter(|s| **s).count(), 2);
+        let pick = |start: bool| -> Vec<f64> {
+            truth
+                .iter()
+                .zip(&starts)
+                .filter(|(_, s)| **s == start)
+                .map(|(t, _)| *t)
+                .collect()
+        };
+        let (tw, ts) = (pick(false), pick(true));
+        assert_eq!(d.measured_switch.missed, (0, 0));
+        assert_eq!(d.measured_switch.walking.len(), tw.len());
+        assert_eq!(d.measured_switch.start.len(), 2);
+        let (mw, ms) = d.measured_switch.stats();
+        let (pw, ps) = d.predicted_switch.stats();
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+        let sd = |v: &[f64]| {
+            let m = mean(v);
+            (v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / (v.len() - 1) as f64).sqrt()
+        };
+        let close = |a: Option<f64>, b: f64| assert!((a.unwrap() - b).abs() < 1e-9, "{a:?} {b}");
+        close(mw.mean_s, mean(&tw));
+        close(mw.sd_s, sd(&tw));
+        close(pw.mean_s, mean(&tw) + 0.03);
+        close(pw.sd_s, sd(&tw));
+        close(ms.mean_s, mean(&ts));
+        close(ps.mean_s, mean(&ts) + 0.03);
+        // quartiles of a two-valued sample: the smaller, the middle, the larger
+        close(mw.q1_s, 0.10);
+        close(mw.q3_s, 0.14);
+        let mut sorted = tw.clone();
+        sorted.sort_by(f64::total_cmp);
+        close(mw.median_s, quantile(&sorted, 0.5).unwrap());
+        assert_eq!(mw.matched, tw.len());
+        // predicted − measured: 0.03 everywhere, no spread
+        let (w, st) = d.predicted_measured.stats();
+        close(w.mean_s, 0.03);
+        close(w.median_s, 0.03);
+        close(w.sd_s, 0.0);
+        close(st.mean_s, 0.03);
+        assert_eq!(w.matched + st.matched, onsets.len());
+    }
+
+    #[test]
+    fn quantiles_interpolate() {
+        let v = [1.0, 2.0, 3.0, 4.0];
+        assert_eq!(quantile(&v, 0.25), Some(1.75));
+        assert_eq!(quantile(&v, 0.5), Some(2.5));
+        assert_eq!(quantile(&v, 1.0), Some(4.0));
+        assert_eq!(quantile(&[7.0], 0.75), Some(7.0));
+        assert_eq!(quantile(&[], 0.5), None);
+        let s = stats(&[0.2], 0);
+        assert_eq!((s.sd_s, s.median_s), (None, Some(0.2)));
     }
 
     #[test]

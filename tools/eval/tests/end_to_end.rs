@@ -141,6 +141,18 @@ fn quick_sweep_writes_everything_and_the_model_evaluates_alone() {
         assert!(md.contains(needle), "results.md lacks {needle:?}:\n{md}");
     }
     assert!(!md.contains("Switch timing"));
+    assert!(!out.join("switch_timing_walking.svg").exists());
+    assert!(!out.join("switch_timing_start.svg").exists());
+    // the predicted-onset assist windows are scored without a switch column too (every test
+    // frame is inside or outside), switch ones not
+    let assist = &overall["assist"];
+    let po = &assist["predicted_onset"];
+    assert_eq!(
+        po["frames"].as_u64().unwrap() + po["outside_frames"].as_u64().unwrap(),
+        overall["frames"].as_u64().unwrap(),
+        "{assist}"
+    );
+    assert!(assist["switch"].is_null(), "{assist}");
     for f in [
         "trace.svg",
         "n_curve.svg",
@@ -249,10 +261,55 @@ fn switch_column_gives_the_switch_timing_section() {
         finite(&pw["mean_abs_s"], "predicted - switch") < 0.3,
         "{pw}"
     );
+    // the distribution of measured − switch: n, sd and quartiles in order
+    let (q1, med, q3) = (
+        finite(&mw["q1_s"], "q1"),
+        finite(&mw["median_s"], "median"),
+        finite(&mw["q3_s"], "q3"),
+    );
+    assert!(q1 <= med && med <= q3, "{mw}");
+    assert!(finite(&mw["sd_s"], "sd") >= 0.0, "{mw}");
+    // the error while assisting, after predicted onsets and after presses
+    let assist = &m["evaluation"]["overall"]["assist"];
+    assert_eq!(assist["window_s"], 0.1);
+    for k in ["predicted_onset", "switch"] {
+        let w = &assist[k];
+        assert!(w["windows"].as_u64().unwrap() >= 8, "{k}: {w}");
+        assert!(finite(&w["mae_n"], k) > 0.0, "{k}: {w}");
+        assert!(finite(&w["outside_mae_n"], k) > 0.0, "{k}: {w}");
+        let frames = w["frames"].as_u64().unwrap() + w["outside_frames"].as_u64().unwrap();
+        assert_eq!(
+            frames,
+            m["evaluation"]["overall"]["frames"].as_u64().unwrap()
+        );
+    }
     let md = read(&out.join("results.md"));
-    assert!(md.contains("## Switch timing (experiment 2)"), "{md}");
+    assert!(
+        md.contains("## Switch timing (experiment 2, Fig. 12)"),
+        "{md}"
+    );
     assert!(md.contains("| predicted − switch, walking |"), "{md}");
     assert!(md.contains("| measured − switch, start |"), "{md}");
+    assert!(
+        md.contains("| Δt | n | mean (s) | sd (s) | q1 (s) | median (s) | q3 (s) |"),
+        "{md}"
+    );
+    assert!(
+        md.contains("### Prediction error while the exoskeleton assists"),
+        "{md}"
+    );
+    assert!(md.contains("| switch press |"), "{md}");
+    assert!(md.contains("![switch timing while walking](switch_timing_walking.svg)"));
+    for f in ["switch_timing_walking.svg", "switch_timing_start.svg"] {
+        check_svg(&out.join(f));
+        let svg = read(&out.join(f));
+        // one box group per subject and one for all; all three comparisons in the legend
+        assert!(
+            svg.contains(">all</text>") && svg.contains(">s01</text>"),
+            "{f}"
+        );
+        assert!(svg.contains("measured onset − switch"), "{f}");
+    }
     let csv = read(&out.join("frames_s01_t03.csv"));
     assert!(csv.lines().next().unwrap().ends_with(",assist_switch"));
     let trace = read(&out.join("trace.svg"));

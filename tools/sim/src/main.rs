@@ -2,7 +2,7 @@
 //! plots one trial as an SVG figure.
 //!
 //! ```text
-//! exo-sim --out DIR [--subjects 9] [--trials 10] [--seed 1] [--duration-s 30]
+//! exo-sim --out DIR [--subjects 9] [--trials 10] [--seed 1] [--duration-s 30] [--switch]
 //! exo-sim --plot-trial DIR/s01/t01.csv --out docs/figures/sim-trial.svg [--from-s A] [--to-s B]
 //! ```
 //!
@@ -11,6 +11,11 @@
 //! parameters as notes. Everything is a pure function of `--seed`: the same command writes the
 //! same bytes. The walks are those the live `acquire --source sim` stream produces for the same
 //! seed, with the same sensor noise, so a model trained here runs on the live pipeline.
+//!
+//! `--switch` adds the `assist_switch` column of the paper's second experiment: the simulated
+//! wearer presses a hand switch ahead of each of their toe-offs
+//! (`exo_acquire::sim::add_switch_column`; the press model and its values are in
+//! `docs/dataset-format.md`). Every other column stays byte for byte what it is without it.
 
 mod svg;
 
@@ -19,7 +24,9 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::Parser;
-use exo_acquire::sim::{NOISE, SubjectParams, TrialKind, protocol, trial_to_dataset};
+use exo_acquire::sim::{
+    NOISE, SubjectParams, SwitchParams, TrialKind, add_switch_column, protocol, trial_to_dataset,
+};
 use exo_shared::dataset::{DatasetMeta, SubjectMeta, write_meta, write_trial};
 
 #[derive(Parser, Debug)]
@@ -44,6 +51,10 @@ struct Args {
     /// Length of each trial, s.
     #[arg(long, default_value_t = 30.0)]
     duration_s: f64,
+    /// Add the `assist_switch` column: the wearer's hand switch, pressed ahead of each toe-off
+    /// (the paper's second experiment).
+    #[arg(long)]
+    switch: bool,
     /// Plot this trial CSV (forces above, IMU signals below) to the SVG file --out instead.
     #[arg(long, value_name = "CSV")]
     plot_trial: Option<PathBuf>,
@@ -132,14 +143,20 @@ fn generate(args: &Args) -> Result<()> {
         description: format!(
             "Simulated subjects walking the paper's protocol (exo-sim --seed {} --subjects {} --trials {} --duration-s {}): \
              two shank IMUs (100 Hz rows of 1000 Hz sensors, acc incl. gravity m/s², gyro rad/s) and three-cell insoles (N). \
-             Sensor noise: acc {} m/s², gyro {} rad/s, force {} N (clamped at 0).",
+             Sensor noise: acc {} m/s², gyro {} rad/s, force {} N (clamped at 0).{}",
             args.seed,
             args.subjects,
             args.trials,
             args.duration_s,
             NOISE.acc,
             NOISE.gyr,
-            NOISE.force
+            NOISE.force,
+            if args.switch {
+                " With an assist_switch column (--switch): the wearer presses a hand switch ahead of each toe-off \
+                 (per subject: mean lead switch_lead_s, spread switch_sd_s, more at the first step of a bout; see the notes)."
+            } else {
+                ""
+            }
         ),
         ..DatasetMeta::default()
     };
@@ -164,7 +181,10 @@ fn write_subject(args: &Args, subject: &SubjectParams) -> Result<SubjectMeta> {
     let plans = protocol(args.seed, subject, args.trials, args.duration_s);
     let mut random_trials = Vec::new();
     for plan in &plans {
-        let trial = trial_to_dataset(subject, plan, args.seed);
+        let mut trial = trial_to_dataset(subject, plan, args.seed);
+        if args.switch {
+            add_switch_column(&mut trial, subject, plan, args.seed);
+        }
         let path = args
             .out
             .join(&subject.id)
@@ -181,6 +201,9 @@ fn write_subject(args: &Args, subject: &SubjectParams) -> Result<SubjectMeta> {
         );
     }
     let mut notes = subject.notes();
+    if args.switch {
+        notes.extend(SwitchParams::generate(subject).notes());
+    }
     for plan in &plans {
         let legs: Vec<&str> = plan
             .bouts
@@ -212,6 +235,7 @@ mod tests {
             trials: 3,
             seed: 3,
             duration_s: 8.0,
+            switch: false,
             plot_trial: None,
             from_s: None,
             to_s: None,
@@ -249,6 +273,35 @@ mod tests {
         assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"));
         assert_eq!(svg.matches("<polyline").count(), 6 + 4 * 3);
         assert!(svg::plot_trial(&ds.subjects[0].trials[0], "x", Some(9.0), Some(12.0)).is_err());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn switch_adds_only_the_column() {
+        let dir = std::env::temp_dir().join(format!("exo-sim-switch-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        generate(&args(dir.join("plain"))).unwrap();
+        let mut a = args(dir.join("switch"));
+        a.switch = true;
+        generate(&a).unwrap();
+        let plain = read_dataset(&dir.join("plain")).unwrap();
+        let sw = read_dataset(&dir.join("switch")).unwrap();
+        assert!(plain.subjects[0].trials[0].assist_switch.is_none());
+        let m = &sw.meta.subjects["s01"];
+        assert!(m.notes.contains_key("switch_lead_s"), "{m:?}");
+        let mut total = 0;
+        for (p, s) in plain.subjects.iter().zip(&sw.subjects) {
+            for (tp, ts) in p.trials.iter().zip(&s.trials) {
+                let col = ts.assist_switch.as_ref().expect("the column");
+                let presses = (1..col.len())
+                    .filter(|&k| col[k] == 1 && col[k - 1] == 0)
+                    .count();
+                assert!(presses >= 1, "{}: no press", ts.name);
+                total += presses;
+                assert_eq!((&tp.t, &tp.imu, &tp.force), (&ts.t, &ts.imu, &ts.force));
+            }
+        }
+        assert!(total >= 12, "{total} presses");
         let _ = std::fs::remove_dir_all(&dir);
     }
 

@@ -13,7 +13,8 @@
 //!   [`exo_shared::PlantarSample`] at 200 Hz per foot, with device clocks (offset, ±50 ppm
 //!   drift), the host's estimate of the measurement time, packets, latency jitter and lost
 //!   packets, in receipt order;
-//! * [`trial_to_dataset`]: the same walk as 100 Hz dataset rows with the same noise.
+//! * [`trial_to_dataset`]: the same walk as 100 Hz dataset rows with the same noise;
+//!   [`add_switch_column`]: the wearer's hand switch for those rows (`switch` module docs).
 //!
 //! Everything is a pure function of the seed: same seed, same samples.
 
@@ -23,6 +24,7 @@ mod gait;
 mod protocol;
 mod radio;
 mod subject;
+mod switch;
 #[cfg(test)]
 mod tests;
 
@@ -34,6 +36,7 @@ pub use radio::{
     RawStream,
 };
 pub use subject::{NOISE, SensorNoise, SubjectParams};
+pub use switch::{Press, SwitchParams, add_switch_column, presses};
 
 /// Standard gravity used by the model, m/s².
 pub const G: f64 = 9.81;
