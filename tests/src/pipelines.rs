@@ -66,5 +66,7 @@ pub fn write(dir: &Path, prefix: &str, services: &[Svc], extra: &str) -> PathBuf
 
 /// The repository's test fixtures directory (`tests/fixtures`).
 pub fn fixture(rel: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures").join(rel)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("fixtures")
+        .join(rel)
 }

@@ -37,8 +37,8 @@ fn swaps_and_kills_under_replay_lose_no_frame_across_swaps_and_send_no_stale_ass
     let status = p.wait_timeout(Duration::from_secs(150));
     let log = read(&dir.join("chaos.log"));
     assert!(status.is_some(), "exo-chaos did not finish:\n{log}");
-    let r: serde_json::Value = serde_json::from_str(&read(&json))
-        .unwrap_or_else(|e| panic!("no report ({e}):\n{log}"));
+    let r: serde_json::Value =
+        serde_json::from_str(&read(&json)).unwrap_or_else(|e| panic!("no report ({e}):\n{log}"));
     let f = &r["figures"];
     let c = &r["counts"];
     // The run did what it is for: swaps both ways and kills, every stage back.
@@ -49,7 +49,11 @@ fn swaps_and_kills_under_replay_lose_no_frame_across_swaps_and_send_no_stale_ass
     assert_eq!(f["unrecovered"], 0, "{r:#}\n{log}");
     // The safety figures.
     assert_eq!(f["frames_lost_in_swaps"], 0, "{r:#}\n{log}");
-    assert_eq!(f["stale_assists"].as_array().unwrap().len(), 0, "{r:#}\n{log}");
+    assert_eq!(
+        f["stale_assists"].as_array().unwrap().len(),
+        0,
+        "{r:#}\n{log}"
+    );
     assert_eq!(f["duplicate_acted_frames"], 0, "{r:#}\n{log}");
     assert!(f["assists"].as_u64().unwrap() > 0, "{r:#}\n{log}");
     assert_eq!(r["passed"], true, "{r:#}\n{log}");

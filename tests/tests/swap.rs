@@ -184,7 +184,10 @@ fn a_live_swap_gives_every_frame_exactly_one_acted_prediction_and_rollback_retur
     assert_ne!(new_pid, old_pid, "{st}");
     assert!(!processes_on_bus(&prefix).contains(&(old_pid as i32)));
     assert!(
-        st["predictor"]["model"].as_str().unwrap().ends_with("alt-n10-s15.safetensors"),
+        st["predictor"]["model"]
+            .as_str()
+            .unwrap()
+            .ends_with("alt-n10-s15.safetensors"),
         "{st}"
     );
     let mut checked = 0;
@@ -193,13 +196,23 @@ fn a_live_swap_gives_every_frame_exactly_one_acted_prediction_and_rollback_retur
             continue;
         }
         let by = w.acted.get(&k).cloned().unwrap_or_default();
-        assert_eq!(by.len(), 1, "frame {k} (handover at {from}) acted on by {by:x?}");
+        assert_eq!(
+            by.len(),
+            1,
+            "frame {k} (handover at {from}) acted on by {by:x?}"
+        );
         let pid = by[0] >> 32;
         let expect = if k < from { old_pid } else { new_pid };
-        assert_eq!(pid, expect, "frame {k}: acted on by pid {pid}, handover at {from}");
+        assert_eq!(
+            pid, expect,
+            "frame {k}: acted on by pid {pid}, handover at {from}"
+        );
         checked += 1;
     }
-    assert!(checked >= 100, "only {checked} frames seen around the handover");
+    assert!(
+        checked >= 100,
+        "only {checked} frames seen around the handover"
+    );
 
     let (ok, text) = ctl(&prefix, &["rollback", "--wait"]);
     assert!(ok, "rollback failed: {text}\n{}", logs(&dir));
@@ -239,7 +252,10 @@ fn a_model_that_does_not_fit_is_refused_and_the_running_predictor_stays() {
     std::fs::write(&bad, b"\x08\x00\x00\x00\x00\x00\x00\x00{\"a\":1}").unwrap();
     let (ok, text) = ctl(&prefix, &["swap", &bad.display().to_string(), "--wait"]);
     assert!(!ok, "{text}");
-    assert!(text.contains("refused") && text.contains("garbage.safetensors"), "{text}");
+    assert!(
+        text.contains("refused") && text.contains("garbage.safetensors"),
+        "{text}"
+    );
     // A file that does not exist never reaches the supervisor.
     let (ok, text) = ctl(&prefix, &["swap", "/nonexistent/m.safetensors"]);
     assert!(!ok && text.contains("/nonexistent/m.safetensors"), "{text}");
@@ -273,11 +289,16 @@ fn estop_command_zeroes_the_motors_and_stays_latched_across_an_actuator_crash() 
     let t_estop = exo_shared::clock::now_ns();
     let stopped = |w: &Watch, after: u64| {
         w.events_seen.iter().any(|e| {
-            e.kind == actuator_event::STOPPED && e.status == SAFE_REASON_ESTOP && e.t_host_ns >= after
+            e.kind == actuator_event::STOPPED
+                && e.status == SAFE_REASON_ESTOP
+                && e.t_host_ns >= after
         })
     };
     assert!(
-        w.until(Duration::from_secs(2), |w| stopped(w, t_estop.saturating_sub(1_000_000_000))),
+        w.until(Duration::from_secs(2), |w| stopped(
+            w,
+            t_estop.saturating_sub(1_000_000_000)
+        )),
         "no STOP after the e-stop command: {:?}\n{}",
         w.events_seen.iter().rev().take(5).collect::<Vec<_>>(),
         read(&dir.join("logs/actuate.log"))
@@ -303,13 +324,7 @@ fn estop_command_zeroes_the_motors_and_stays_latched_across_an_actuator_crash() 
         .filter(|c| c.t_written_ns > t_kill)
         .collect();
     assert!(sent.is_empty(), "assists while e-stopped: {sent:?}");
-    assert!(
-        w.acted
-            .values()
-            .flatten()
-            .count()
-            > 0
-    );
+    assert!(w.acted.values().flatten().count() > 0);
 
     let (ok, text) = ctl(&prefix, &["clear-estop"]);
     assert!(ok, "{text}");

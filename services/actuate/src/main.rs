@@ -422,15 +422,16 @@ fn run(args: Args) -> Result<()> {
         if let Some(c) = latest {
             let want = c.estop != 0;
             if want && !control_estop {
-                tracing::warn!(seq = c.seq, "e-stop (control command): motors off, latched until cleared");
+                tracing::warn!(
+                    seq = c.seq,
+                    "e-stop (control command): motors off, latched until cleared"
+                );
                 sched.estop(clock::now_ns(), &mut |a| exec.run(a));
-            } else if !want && control_estop {
-                if sched.clear_estop() {
-                    tracing::info!(
-                        resume_after = cfg.resume_after,
-                        "e-stop cleared (control command): assisting after fresh predictions"
-                    );
-                }
+            } else if !want && control_estop && sched.clear_estop() {
+                tracing::info!(
+                    resume_after = cfg.resume_after,
+                    "e-stop cleared (control command): assisting after fresh predictions"
+                );
             }
             control_estop = want;
         }

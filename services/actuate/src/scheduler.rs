@@ -311,7 +311,8 @@ impl Scheduler {
             now_ns,
             actuator_event::ACTED,
             u32::MAX,
-            acted::FRESH * u32::from(fresh) | acted::ASSISTING * u32::from(self.mode == Mode::Active),
+            (acted::FRESH * u32::from(fresh))
+                | (acted::ASSISTING * u32::from(self.mode == Mode::Active)),
             p.frame_index,
         );
         acted.predictor_id = p.predictor_id;

@@ -159,7 +159,11 @@ impl Handover {
             from_frame = c.from_frame,
             active_pid = c.active_pid,
             "handover announced: {} from frame {}",
-            if new == role::ACTIVE { "active" } else { "shadow" },
+            if new == role::ACTIVE {
+                "active"
+            } else {
+                "shadow"
+            },
             c.from_frame
         );
         self.pending = Some((c.from_frame, new));
@@ -266,7 +270,8 @@ fn run(args: Args) -> anyhow::Result<()> {
                         failure = Some(anyhow::anyhow!("frame {}: {e}", f.index));
                         return;
                     }
-                    let mut force = [[0f32; exo_shared::payload::MAX_CELLS]; exo_shared::payload::FEET];
+                    let mut force =
+                        [[0f32; exo_shared::payload::MAX_CELLS]; exo_shared::payload::FEET];
                     model.scatter_output(&output, &mut force);
                     gait.update(&force, force_mask);
                     warmup += 1;

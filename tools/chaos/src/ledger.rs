@@ -189,8 +189,10 @@ impl Ledger {
                 "kill {} {:.0} ms before (recovered {})",
                 kl.service,
                 (t - kl.t_ns) as f64 / 1e6,
-                kl.recovered_ns
-                    .map_or("never".into(), |r| format!("{:.0} ms after it", (r - kl.t_ns) as f64 / 1e6))
+                kl.recovered_ns.map_or("never".into(), |r| format!(
+                    "{:.0} ms after it",
+                    (r - kl.t_ns) as f64 / 1e6
+                ))
             ));
         }
         if let Some(h) = hand {
@@ -256,9 +258,10 @@ impl Ledger {
                 .handovers
                 .iter()
                 .any(|&h| k + SWAP_WINDOW_FRAMES >= h && k <= h + SWAP_WINDOW_FRAMES);
-            let in_outage = self.kills.iter().zip(&outage_from).any(|(kl, &from)| {
-                k > from && kl.recovered_ns.is_none_or(|t| r.t_frame_ns <= t)
-            });
+            let in_outage =
+                self.kills.iter().zip(&outage_from).any(|(kl, &from)| {
+                    k > from && kl.recovered_ns.is_none_or(|t| r.t_frame_ns <= t)
+                });
             // A swap's window first: a loss there is never excused by a kill (the chaos loop
             // keeps kills out of swap windows).
             if in_swap {

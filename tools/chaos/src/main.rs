@@ -71,7 +71,11 @@ struct Args {
     #[arg(long, default_value_t = 100)]
     shadow_frames: u32,
     /// Stages to kill.
-    #[arg(long, value_delimiter = ',', default_value = "acquire,resample,predict,actuate")]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "acquire,resample,predict,actuate"
+    )]
     kill: Vec<String>,
     /// Write the report as JSON here too.
     #[arg(long, value_name = "FILE")]
@@ -173,7 +177,8 @@ fn run(args: Args) -> Result<bool> {
         bail!("--duration must be a positive number of seconds");
     }
     let shutdown = Shutdown::install().context("installing the signal handlers")?;
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
     let out = std::fs::canonicalize(&args.out)?;
     let mut models: Vec<PathBuf> = Vec::new();
     for m in &args.models {
@@ -229,7 +234,10 @@ fn run(args: Args) -> Result<bool> {
             match &ev {
                 SupervisorEvent::Ready { service, .. } => ledger.back(service),
                 SupervisorEvent::Restarted { service, .. } => {
-                    *counts.restarts_by_service.entry(service.clone()).or_default() += 1;
+                    *counts
+                        .restarts_by_service
+                        .entry(service.clone())
+                        .or_default() += 1;
                 }
                 _ => {}
             }
@@ -243,7 +251,8 @@ fn run(args: Args) -> Result<bool> {
             let st = sup.status_report();
             if let Some(sw) = st.predictor.and_then(|p| p.swap) {
                 let key = (sw.phase.clone(), sw.candidate_pid);
-                let settled = matches!(sw.phase.as_str(), "done" | "refused" | "failed" | "aborted");
+                let settled =
+                    matches!(sw.phase.as_str(), "done" | "refused" | "failed" | "aborted");
                 swap_running = !settled;
                 if settled && seen_report.as_ref() != Some(&key) {
                     seen_report = Some(key);
@@ -293,7 +302,10 @@ fn run(args: Args) -> Result<bool> {
                     unsafe { libc::kill(pid as i32, libc::SIGKILL) };
                     ledger.kill(name, pid, clock::now_ns());
                     *counts.kills_by_service.entry(name.clone()).or_default() += 1;
-                    println!("[{:7.2} s] kill -9 {name} (pid {pid})", clock::secs(now - t0));
+                    println!(
+                        "[{:7.2} s] kill -9 {name} (pid {pid})",
+                        clock::secs(now - t0)
+                    );
                 }
             } else {
                 swap_no += 1;
@@ -408,7 +420,10 @@ fn run(args: Args) -> Result<bool> {
 fn print_report(r: &Report) {
     let f = &r.figures;
     let c = &r.counts;
-    println!("\nexo-chaos report ({:.1} s, seed {})", r.duration_s, r.seed);
+    println!(
+        "\nexo-chaos report ({:.1} s, seed {})",
+        r.duration_s, r.seed
+    );
     println!(
         "swaps           {} started, {} done, {} rollbacks done, {} refused, {} failed",
         c.swaps_started, c.swaps_done, c.rollbacks_done, c.swaps_refused, c.swaps_failed
@@ -456,7 +471,10 @@ fn print_report(r: &Report) {
         f.stale_assists.len()
     );
     for b in f.stale_assists.iter().take(10) {
-        println!("  frame {} ({}): {}", b.frame_index, b.predictor_id, b.reason);
+        println!(
+            "  frame {} ({}): {}",
+            b.frame_index, b.predictor_id, b.reason
+        );
     }
     println!(
         "recovery        p50 {} ms, max {} ms ({} unrecovered)",

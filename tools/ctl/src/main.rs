@@ -23,7 +23,10 @@ use clap::{Parser, Subcommand};
 use exo_supervisor::control::{Client, Request, Response, StatusReport, SwapReport};
 
 #[derive(Parser, Debug)]
-#[command(version, about = "Swap, roll back, e-stop and inspect a running exoskeleton pipeline")]
+#[command(
+    version,
+    about = "Swap, roll back, e-stop and inspect a running exoskeleton pipeline"
+)]
 struct Args {
     /// The supervisor's control socket (default: the one of the bus prefix).
     #[arg(long, global = true, value_name = "PATH")]
@@ -144,10 +147,7 @@ fn run(args: Args) -> Result<bool> {
             .and_then(|s| s.predictor.as_ref())
             .and_then(|p| p.swap.clone());
         if let Some(s) = swap
-            && matches!(
-                s.phase.as_str(),
-                "done" | "refused" | "failed" | "aborted"
-            )
+            && matches!(s.phase.as_str(), "done" | "refused" | "failed" | "aborted")
         {
             if args.json {
                 println!("{}", serde_json::to_string_pretty(&s)?);

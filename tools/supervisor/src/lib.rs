@@ -19,6 +19,13 @@
 //!   limit, applied between fork and exec ([`tuning`]); a knob the kernel refuses is reported
 //!   ([`SupervisorEvent::TuningNotApplied`]) and the service runs without it.
 //!
+//! * **operate** – the supervisor answers a control socket ([`control`]: `exo-ctl`, the
+//!   console): status, e-stop, restart, and the **live predictor swap** ([`swap`]): a shadow
+//!   predictor with the new model, its agreement with the active one, a handover at an
+//!   announced frame so that every frame has exactly one active prediction, rollback. It is
+//!   on the bus for that: it publishes the control state (`exo/control`) and observes frames
+//!   and predictions.
+//!
 //! Children run in their own process groups, so a terminal Ctrl-C reaches only the
 //! supervisor, which then stops them in its order; and they get `PR_SET_PDEATHSIG = SIGTERM`,
 //! so a SIGKILLed supervisor leaves no orphans. Linux delivers that signal when the spawning

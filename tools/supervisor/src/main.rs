@@ -48,6 +48,9 @@ fn main() -> Result<()> {
         .with_context(|| format!("loading pipeline {}", args.pipeline.display()))?;
 
     if args.check {
+        // A report piped into `head` ends quietly when the pipe closes.
+        // SAFETY: restoring the default disposition of SIGPIPE before any thread starts.
+        unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
         return check(&pipeline);
     }
 

@@ -698,7 +698,15 @@ impl Pipeline {
                 swap.service = Some(name.get_ref().clone());
             }
             if let Some(v) = &w.shadow_frames {
-                check_range(&ctx, "swap.shadow_frames".into(), *v.get_ref(), nspan(v), 1, 100_000, "frames")?;
+                check_range(
+                    &ctx,
+                    "swap.shadow_frames".into(),
+                    *v.get_ref(),
+                    nspan(v),
+                    1,
+                    100_000,
+                    "frames",
+                )?;
                 swap.shadow_frames = *v.get_ref() as u32;
             }
             if let Some(v) = &w.gate_mae_n {
@@ -713,11 +721,27 @@ impl Pipeline {
                 swap.gate_mae_n = g;
             }
             if let Some(v) = &w.handover_margin_frames {
-                check_range(&ctx, "swap.handover_margin_frames".into(), *v.get_ref(), nspan(v), 2, 1_000, "frames")?;
+                check_range(
+                    &ctx,
+                    "swap.handover_margin_frames".into(),
+                    *v.get_ref(),
+                    nspan(v),
+                    2,
+                    1_000,
+                    "frames",
+                )?;
                 swap.handover_margin_frames = *v.get_ref() as u32;
             }
             if let Some(v) = &w.timeout_ms {
-                check_range(&ctx, "swap.timeout_ms".into(), *v.get_ref(), nspan(v), 100, MAX_READY_TIMEOUT_MS, "ms")?;
+                check_range(
+                    &ctx,
+                    "swap.timeout_ms".into(),
+                    *v.get_ref(),
+                    nspan(v),
+                    100,
+                    MAX_READY_TIMEOUT_MS,
+                    "ms",
+                )?;
                 swap.timeout = ms(*v.get_ref());
             }
         }

@@ -361,15 +361,25 @@ mod tests {
 
     #[test]
     fn args_swap_the_model_and_role_and_keep_the_rest() {
-        let args: Vec<String> = ["--imus", "2", "--model", "a.st", "--role=active", "--gait", "g"]
-            .iter()
-            .map(|s| s.to_string())
-            .collect();
+        let args: Vec<String> = [
+            "--imus",
+            "2",
+            "--model",
+            "a.st",
+            "--role=active",
+            "--gait",
+            "g",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
         assert_eq!(model_of(&args), Some(PathBuf::from("a.st")));
         let c = args_with(&args, &Some("/m/b.st".into()), Some("shadow"));
         assert_eq!(
             c,
-            ["--imus", "2", "--gait", "g", "--model", "/m/b.st", "--role", "shadow"]
+            [
+                "--imus", "2", "--gait", "g", "--model", "/m/b.st", "--role", "shadow"
+            ]
         );
         assert_eq!(model_of(&c), Some(PathBuf::from("/m/b.st")));
         let bundled = args_with(&c, &None, None);

@@ -1,7 +1,6 @@
 //! The supervisor's live operations: the control socket's requests (status, swap, rollback,
 //! e-stop, restart) and the swap state machine (see [`crate::swap`]).
 
-use std::path::PathBuf;
 use std::time::Duration;
 
 use exo_shared::clock;
@@ -50,11 +49,10 @@ struct SwapRun {
 impl Live {
     pub(crate) fn open(pipeline: &Pipeline) -> Result<Self, SupervisorError> {
         let plane = ControlPlane::open(&pipeline.bus_prefix)?;
-        let server = Server::bind(&pipeline.control_socket).map_err(|e| {
-            SupervisorError::Control {
+        let server =
+            Server::bind(&pipeline.control_socket).map_err(|e| SupervisorError::Control {
                 detail: e.to_string(),
-            }
-        })?;
+            })?;
         Ok(Self {
             plane,
             server,
@@ -216,7 +214,9 @@ impl Supervisor {
             return Response::error(format!("publishing the e-stop failed: {e}"));
         }
         let message = match (on, was) {
-            (true, _) => "e-stop latched: the actuator stops the motors and sends no assist until clear-estop",
+            (true, _) => {
+                "e-stop latched: the actuator stops the motors and sends no assist until clear-estop"
+            }
             (false, true) => "e-stop cleared: the actuator resumes on fresh predictions",
             (false, false) => "e-stop was not latched",
         };
@@ -304,7 +304,9 @@ impl Supervisor {
         };
         self.slots[i].starts = start_no;
         let pid = proc.pid();
-        let frames = shadow_frames.unwrap_or(self.pipeline.swap.shadow_frames).max(1);
+        let frames = shadow_frames
+            .unwrap_or(self.pipeline.swap.shadow_frames)
+            .max(1);
         let what = if rollback { "rollback" } else { "swap" };
         let message = format!(
             "{what} to {} started: candidate pid {pid} in shadow for {frames} frames",
@@ -406,9 +408,7 @@ impl Supervisor {
                         let back = self.hand_back(&name);
                         (
                             "failed",
-                            format!(
-                                "the candidate exited during the handover ({status}); {back}"
-                            ),
+                            format!("the candidate exited during the handover ({status}); {back}"),
                         )
                     }
                 };
@@ -681,7 +681,7 @@ impl Supervisor {
 }
 
 /// The lines of a log's tail that carry an error (else the last lines).
-fn error_lines(log: &PathBuf) -> String {
+fn error_lines(log: &std::path::Path) -> String {
     let tail = process::log_tail(log, 40);
     let errors: Vec<&str> = tail
         .lines()
