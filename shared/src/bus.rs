@@ -115,6 +115,7 @@ impl Bus {
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ipc::Service>()
             .map_err(|e| node_err(&e))?;
+        crate::access::restrict_bus_segments(prefix).map_err(|e| node_err(&format_args!("{e}")))?;
         Ok(Self {
             node,
             prefix: prefix.to_string(),

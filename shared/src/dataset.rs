@@ -334,7 +334,11 @@ pub fn read_trial(path: &Path) -> Result<Trial, DatasetError> {
     let mut trial = Trial::new(&name, sites, mask, switch);
     for (n, line) in lines.enumerate() {
         let line_no = n + 2;
-        let line = line.map_err(io)?;
+        // a read error (invalid UTF-8) names its line
+        let line = line.map_err(|e| DatasetError::Invalid {
+            path: path.to_path_buf(),
+            detail: format!("line {line_no}: {e}"),
+        })?;
         if line.trim().is_empty() {
             continue;
         }
@@ -373,6 +377,10 @@ pub fn read_trial(path: &Path) -> Result<Trial, DatasetError> {
                         return Err(verr(&format!("a time after the previous row's {prev}")));
                     }
                     t = v;
+                }
+                // channels are f32: a value beyond its range would become infinite
+                Col::Imu(..) | Col::Force(..) if !(v as f32).is_finite() => {
+                    return Err(verr("a finite number within the f32 range (|x| < 3.4e38)"));
                 }
                 Col::Imu(s, k) => imu[s][k] = v as f32,
                 Col::Force(f, s) => force[f][s] = v as f32,

@@ -12,12 +12,15 @@
 //! * [`clock`]: CLOCK_MONOTONIC nanoseconds, the only host time base of the project;
 //! * [`shutdown`] and [`ready`]: SIGINT/SIGTERM handling and the readiness handshake with the
 //!   supervisor;
-//! * [`dataset`]: the on-disk dataset format (100 Hz CSV) read and written by the tools.
+//! * [`dataset`]: the on-disk dataset format (100 Hz CSV) read and written by the tools;
+//! * [`access`]: access rights: no file or segment of the pipeline is accessible by other users
+//!   (umask, the bus's node counter segment).
 //!
 //! The paper's general form holds throughout: `m` IMUs with 6 channels each and `k` force cells
 //! per foot. Capacities are fixed ([`payload::MAX_IMUS`], [`payload::MAX_CELLS`]); the counts in
 //! use travel in the payload.
 
+pub mod access;
 pub mod bus;
 pub mod clock;
 pub mod dataset;

@@ -156,6 +156,12 @@ impl GaitConfig {
             "expected >= toe_threshold_n",
         )?;
         check("hysteresis_n", hyst, hyst >= 0.0, "expected >= 0")?;
+        check(
+            "hysteresis_n",
+            hyst,
+            (load + hyst).is_finite(),
+            "expected swing_load_n + hysteresis_n (the stance threshold) to be finite",
+        )?;
         let f = self.min_dwell_frames as f32;
         check(
             "min_dwell_frames",

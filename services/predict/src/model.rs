@@ -343,10 +343,9 @@ impl Model {
 
     /// Parses and validates the bytes of a model file.
     pub fn from_bytes(bytes: &[u8]) -> Result<Model, ModelProblem> {
-        let st =
-            SafeTensors::deserialize(bytes).map_err(|e| ModelProblem::Format(format!("{e:?}")))?;
-        let (_, header) = SafeTensors::read_metadata(bytes)
-            .map_err(|e| ModelProblem::Format(format!("{e:?}")))?;
+        let format = |e| ModelProblem::Format(describe_format_error(bytes, &e));
+        let st = SafeTensors::deserialize(bytes).map_err(format)?;
+        let (_, header) = SafeTensors::read_metadata(bytes).map_err(format)?;
         let json = header
             .metadata()
             .as_ref()
@@ -878,7 +877,122 @@ fn parse_meta(json: &str) -> Result<ModelMeta, ModelProblem> {
             ));
         }
     }
-    serde_json::from_value(v).map_err(|e| ModelProblem::MetadataJson(e.to_string()))
+    // The path names the field of a wrong type or value (serde_json alone does not).
+    serde_path_to_error::deserialize(v).map_err(|e| {
+        let field = e.path().to_string();
+        let detail = e.into_inner().to_string();
+        if field == "." {
+            ModelProblem::MetadataJson(detail)
+        } else {
+            meta_err(field, detail)
+        }
+    })
+}
+
+/// What is wrong with bytes that are not a safetensors file, with the byte offsets involved
+/// (safetensors' own errors name neither the bytes nor the tensor).
+fn describe_format_error(bytes: &[u8], e: &safetensors::SafeTensorError) -> String {
+    use safetensors::SafeTensorError as E;
+    use safetensors::tensor::TensorInfo;
+    let len = bytes.len();
+    let n = bytes
+        .get(..8)
+        .map_or(0, |b| u64::from_le_bytes(b.try_into().unwrap_or_default()));
+    let stop = 8u128 + u128::from(n);
+    let header = usize::try_from(stop)
+        .ok()
+        .and_then(|stop| bytes.get(8..stop))
+        .and_then(|h| std::str::from_utf8(h).ok());
+    // The header's tensor entries, as far as they parse.
+    let entries = || -> Vec<(String, Result<TensorInfo, String>)> {
+        let Some(Ok(serde_json::Value::Object(map))) = header.map(serde_json::from_str) else {
+            return Vec::new();
+        };
+        map.into_iter()
+            .filter(|(k, _)| k != "__metadata__")
+            .map(|(k, v)| (k, serde_json::from_value(v).map_err(|e| e.to_string())))
+            .collect()
+    };
+    match e {
+        E::HeaderTooSmall => {
+            format!("the file is {len} bytes, too short for the header length at bytes 0..8")
+        }
+        E::HeaderTooLarge | E::InvalidHeaderLength => format!(
+            "bytes 0..8 give a JSON header of {n} bytes, ending at byte {stop}, but the file is {len} bytes"
+        ),
+        E::InvalidHeader => {
+            let h = &bytes[8.min(len)..usize::try_from(stop).unwrap_or(len).min(len)];
+            let at = std::str::from_utf8(h).err().map_or(0, |u| u.valid_up_to());
+            format!(
+                "the JSON header (bytes 8..{stop}) is not UTF-8 at byte {}",
+                8 + at
+            )
+        }
+        E::InvalidHeaderStart | E::InvalidHeaderDeserialization => {
+            let h = header.unwrap_or("");
+            match serde_json::from_str::<serde_json::Value>(h) {
+                Err(j) => {
+                    let line_start: usize = h
+                        .split_inclusive('\n')
+                        .take(j.line().saturating_sub(1))
+                        .map(str::len)
+                        .sum();
+                    format!(
+                        "the JSON header (bytes 8..{stop}) is not valid JSON at byte {}: {j}",
+                        8 + line_start + j.column().saturating_sub(1)
+                    )
+                }
+                Ok(_) => match entries()
+                    .into_iter()
+                    .find_map(|(k, r)| r.err().map(|e| (k, e)))
+                {
+                    Some((name, why)) => {
+                        format!("the JSON header (bytes 8..{stop}): tensor {name:?}: {why}")
+                    }
+                    None => format!(
+                        "the JSON header (bytes 8..{stop}) is not a safetensors header (an object of tensors with dtype, shape and data_offsets, and a __metadata__ map of strings)"
+                    ),
+                },
+            }
+        }
+        E::MetadataIncompleteBuffer => {
+            let end = entries()
+                .iter()
+                .filter_map(|(_, r)| r.as_ref().ok().map(|i| i.data_offsets.1))
+                .max()
+                .unwrap_or(0);
+            format!(
+                "the header's tensors end at byte {} (data section from byte {stop}), but the file is {len} bytes",
+                stop + end as u128
+            )
+        }
+        E::InvalidOffset(name) => format!(
+            "tensor {name:?}: its data_offsets do not continue where the previous tensor ends (data section: bytes {stop}..{len})"
+        ),
+        E::TensorInvalidInfo | E::ValidationOverflow => {
+            let bad = entries().into_iter().find_map(|(k, r)| {
+                let i = r.ok()?;
+                let want = i
+                    .shape
+                    .iter()
+                    .try_fold(i.dtype.size(), |a, &d| a.checked_mul(d));
+                (want != i.data_offsets.1.checked_sub(i.data_offsets.0)).then_some((k, i))
+            });
+            match bad {
+                Some((name, i)) => format!(
+                    "tensor {name:?}: shape {:?} of {:?} does not fill its data_offsets {}..{} (bytes {}..{} of the file)",
+                    i.shape,
+                    i.dtype,
+                    i.data_offsets.0,
+                    i.data_offsets.1,
+                    stop + i.data_offsets.0 as u128,
+                    stop + i.data_offsets.1 as u128
+                ),
+                None => format!("{e:?} (header bytes 8..{stop}, file {len} bytes)"),
+            }
+        }
+        other => format!("{other:?} (header bytes 8..{stop}, file {len} bytes)"),
+    }
 }
 
 /// Input names must be whole IMU blocks `<site>_acc_x .. <site>_gyr_z` in order.

@@ -294,7 +294,7 @@ pub fn spawn(req: &SpawnRequest) -> Result<Proc, SupervisorError> {
     let log_fd = log.as_raw_fd();
     // SAFETY: getpid is always safe.
     let parent = unsafe { libc::getpid() };
-    // SAFETY: the closure only makes async-signal-safe calls (prctl, getppid, getpid, fcntl,
+    // SAFETY: the closure only makes async-signal-safe calls (prctl, getppid, umask, getpid, fcntl,
     // dup2, write, sched_setaffinity, setrlimit, sched_setscheduler) on data prepared before
     // the fork, and allocates nothing. The log header is
     // written before the dup2, so a log descriptor numbered 3 is still the log then.
@@ -314,6 +314,9 @@ pub fn spawn(req: &SpawnRequest) -> Result<Proc, SupervisorError> {
             if libc::getppid() != parent {
                 return Err(io::Error::from_raw_os_error(libc::ESRCH));
             }
+            // No file or segment of the child is accessible by other users, whatever the
+            // command (exo_shared::access).
+            libc::umask(libc::umask(0o077) | exo_shared::access::UMASK_OTHERS as libc::mode_t);
             let mut digits = [0u8; 10];
             write_all_raw(log_fd, &head);
             write_all_raw(log_fd, u32_to_dec(libc::getpid() as u32, &mut digits));

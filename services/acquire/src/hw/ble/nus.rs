@@ -196,6 +196,11 @@ impl NusDecoder {
         self.stats
     }
 
+    /// Bytes of a partial frame waiting for the rest.
+    pub fn buffered(&self) -> usize {
+        self.len
+    }
+
     /// Forgets a partial frame (after a reconnection).
     pub fn reset(&mut self) {
         self.len = 0;
