@@ -3,6 +3,7 @@
 //! iceoryx2 prefix, and check that nothing is left behind.
 
 pub mod pipelines;
+pub mod webdriver;
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
