@@ -101,6 +101,14 @@ fn check_fit(model: &Model, origin: &str, args: &Args) -> anyhow::Result<()> {
             args.imus
         );
     }
+    let rate = model.meta().frame_rate_hz;
+    let grid = 1e9 / FRAME_PERIOD_NS as f64;
+    if (rate - grid).abs() > 1e-6 * grid {
+        bail!(
+            "{origin} does not fit: it was trained on frames at {rate} Hz but the pipeline's \
+             frames are at {grid} Hz (its window and horizon would mean other times)"
+        );
+    }
     let mask = model.force_mask();
     for foot in 0..exo_shared::payload::FEET {
         let toe = 1u32 << (foot * exo_shared::payload::MAX_CELLS + exo_shared::payload::cell::TOE);

@@ -543,9 +543,9 @@ impl Supervisor {
         if let Some(live) = self.live.as_mut() {
             live.stop_candidate(self.pipeline.stop_grace);
         }
-        // The supervisor's own node goes before the sweep.
-        self.live = None;
         report.nodes = clean_dead_nodes(&self.pipeline.bus_prefix).map_err(|e| e.to_string());
+        // Our own node last (it is alive: the sweep leaves it); dropping it removes it cleanly.
+        self.live = None;
         match &report.nodes {
             Ok(s) if s.removed > 0 || s.failed > 0 => {
                 tracing::info!(
