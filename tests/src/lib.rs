@@ -85,7 +85,8 @@ pub fn is_persistent(p: &Path) -> bool {
     p.to_string_lossy().ends_with("global_mgmt")
 }
 
-/// Removes what a test's bus left by design (call once every process is gone).
+/// Removes what a test's bus left by design (call once every process is gone), and the control
+/// socket a SIGKILLed supervisor of that prefix left.
 pub fn remove_bus_files(prefix: &str) {
     for p in bus_files(prefix) {
         if p.is_dir() {
@@ -94,6 +95,7 @@ pub fn remove_bus_files(prefix: &str) {
             let _ = std::fs::remove_file(&p);
         }
     }
+    let _ = std::fs::remove_file(exo_supervisor::control::default_socket_path(prefix));
 }
 
 /// A child process that is killed (and reaped) when dropped.

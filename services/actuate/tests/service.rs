@@ -24,6 +24,25 @@ fn unique_prefix() -> String {
     format!("t{:08x}_", rand::random::<u32>())
 }
 
+/// Removes the files of a test's bus prefix on drop (iceoryx2 keeps a management segment per
+/// prefix after the last node is gone). Declare it before the service so it drops after it.
+struct BusFiles(String);
+
+impl Drop for BusFiles {
+    fn drop(&mut self) {
+        for dir in ["/dev/shm", "/tmp/iceoryx2/services", "/tmp/iceoryx2/nodes"] {
+            let Ok(rd) = std::fs::read_dir(dir) else {
+                continue;
+            };
+            for e in rd.flatten() {
+                if e.file_name().to_string_lossy().starts_with(&self.0) {
+                    let _ = std::fs::remove_file(e.path());
+                }
+            }
+        }
+    }
+}
+
 /// A running `exo-actuate`; killed and reaped on drop if still alive.
 struct Service {
     child: Option<Child>,
@@ -213,6 +232,7 @@ fn bad_configuration_is_refused_with_the_field_name() {
 #[test]
 fn sigterm_sends_stop_and_exits_zero() {
     let prefix = unique_prefix();
+    let _files = BusFiles(prefix.clone());
     let mut svc = Service::start(&prefix, &[]);
     let bus = Bus::open_with_prefix("test-observer", &prefix).unwrap();
     let events = bus.observer(&topics::ACTUATOR_EVENTS, 64).unwrap();
@@ -247,6 +267,7 @@ fn sigterm_sends_stop_and_exits_zero() {
 #[test]
 fn predictions_become_timed_assists() {
     let prefix = unique_prefix();
+    let _files = BusFiles(prefix.clone());
     let mut svc = Service::start(&prefix, &["--t-dr-ms", "60"]);
     let bus = Bus::open_with_prefix("test-predictor", &prefix).unwrap();
     let publisher = bus.publisher(&topics::PREDICTIONS).unwrap();

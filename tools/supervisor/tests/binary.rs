@@ -5,7 +5,7 @@ mod common;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use common::{TempDir, alive, esrch, unique_prefix, wait_for};
+use common::{TempDir, alive, esrch, wait_for};
 
 const BIN: &str = env!("CARGO_BIN_EXE_exo-supervisor");
 const LIMIT: Duration = Duration::from_secs(30);
@@ -16,7 +16,7 @@ fn write_pipeline(dir: &TempDir, services: &str) -> std::path::PathBuf {
         &p,
         format!(
             "[bus]\nprefix = \"{}\"\n[supervisor]\nstop_grace_ms = 500\n{services}",
-            unique_prefix()
+            dir.prefix()
         ),
     )
     .unwrap();

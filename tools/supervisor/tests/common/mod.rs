@@ -9,8 +9,11 @@ use exo_supervisor::{Pipeline, Supervisor, SupervisorEvent};
 
 static COUNTER: AtomicU32 = AtomicU32::new(0);
 
-/// A directory of its own for one test, removed on drop.
-pub struct TempDir(pub PathBuf);
+/// A directory of its own for one test, removed on drop, with the bus prefixes the test used:
+/// their shared memory and iceoryx2 files are removed on drop too (the supervisor joins the
+/// bus, and iceoryx2 keeps a management segment per prefix; a SIGKILLed supervisor leaves its
+/// node's files). Declare it first in a test so it drops last.
+pub struct TempDir(pub PathBuf, std::sync::Mutex<Vec<String>>);
 
 impl TempDir {
     pub fn new(test: &str) -> Self {
@@ -18,7 +21,14 @@ impl TempDir {
         let dir = std::env::temp_dir().join(format!("exo-sup-{test}-{}-{n}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).unwrap();
-        Self(dir)
+        Self(dir, std::sync::Mutex::new(Vec::new()))
+    }
+
+    /// A fresh bus prefix whose files this directory removes when it drops.
+    pub fn prefix(&self) -> String {
+        let p = unique_prefix();
+        self.1.lock().unwrap().push(p.clone());
+        p
     }
 
     pub fn path(&self) -> &Path {
@@ -33,7 +43,36 @@ impl TempDir {
 impl Drop for TempDir {
     fn drop(&mut self) {
         let _ = std::fs::remove_dir_all(&self.0);
+        for prefix in self.1.lock().unwrap().iter() {
+            remove_bus_files(prefix);
+        }
     }
+}
+
+/// Removes every file of bus `prefix` in `/dev/shm` and `/tmp/iceoryx2` (once its processes
+/// are gone).
+pub fn remove_bus_files(prefix: &str) {
+    fn walk(dir: &Path, prefix: &str) {
+        let Ok(rd) = std::fs::read_dir(dir) else {
+            return;
+        };
+        for e in rd.flatten() {
+            let p = e.path();
+            if e.file_name().to_string_lossy().starts_with(prefix) {
+                if p.is_dir() {
+                    let _ = std::fs::remove_dir_all(&p);
+                } else {
+                    let _ = std::fs::remove_file(&p);
+                }
+            } else if p.is_dir() {
+                walk(&p, prefix);
+            }
+        }
+    }
+    walk(Path::new("/dev/shm"), prefix);
+    walk(Path::new("/tmp/iceoryx2"), prefix);
+    // A supervisor that was SIGKILLed leaves its control socket.
+    let _ = std::fs::remove_file(exo_supervisor::control::default_socket_path(prefix));
 }
 
 /// A bus prefix no other test (or run) uses.
@@ -46,7 +85,7 @@ pub fn unique_prefix() -> String {
 pub fn pipeline(dir: &TempDir, supervisor: &str, services: &str) -> Pipeline {
     let text = format!(
         "[bus]\nprefix = \"{}\"\n[supervisor]\nlog_dir = \"logs\"\n{supervisor}\n{services}",
-        unique_prefix()
+        dir.prefix()
     );
     let path = dir.path().join("pipeline.toml");
     std::fs::write(&path, text).unwrap();
