@@ -85,6 +85,27 @@ pub fn is_persistent(p: &Path) -> bool {
     p.to_string_lossy().ends_with("global_mgmt")
 }
 
+/// Checks that a test's pipeline left nothing: no process on bus `prefix` (waiting up to
+/// `wait` for the last ones to exit) and no shared memory or service file but the persistent
+/// management segment; then removes what remains ([`remove_bus_files`]).
+pub fn assert_bus_clean(prefix: &str, wait: Duration) {
+    let gone = eventually(wait, || processes_on_bus(prefix).is_empty().then_some(()));
+    assert!(
+        gone.is_some(),
+        "processes left on the bus: {:?}",
+        processes_on_bus(prefix)
+    );
+    let files: Vec<_> = bus_files(prefix)
+        .into_iter()
+        .filter(|p| !is_persistent(p))
+        .collect();
+    assert!(
+        files.is_empty(),
+        "shared memory / service files left behind: {files:?}"
+    );
+    remove_bus_files(prefix);
+}
+
 /// Removes what a test's bus left by design (call once every process is gone), and the control
 /// socket a SIGKILLed supervisor of that prefix left.
 pub fn remove_bus_files(prefix: &str) {

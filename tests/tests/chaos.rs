@@ -59,11 +59,5 @@ fn swaps_and_kills_under_replay_lose_no_frame_across_swaps_and_send_no_stale_ass
     assert_eq!(r["passed"], true, "{r:#}\n{log}");
     assert!(status.unwrap().success(), "{log}");
 
-    let files: Vec<_> = bus_files(&prefix)
-        .into_iter()
-        .filter(|p| !is_persistent(p))
-        .collect();
-    assert!(files.is_empty(), "left behind: {files:?}");
-    assert!(processes_on_bus(&prefix).is_empty());
-    remove_bus_files(&prefix);
+    assert_bus_clean(&prefix, Duration::ZERO);
 }

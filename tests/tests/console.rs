@@ -269,20 +269,7 @@ fn console_shows_a_live_walk_in_a_headless_browser_and_its_estop_zeroes_the_moto
     drop(bus);
     stop(&mut console, &console_log);
     stop(&mut exo, &exo_log);
-    let gone = eventually(Duration::from_secs(10), || {
-        processes_on_bus(&prefix).is_empty().then_some(())
-    });
-    assert!(
-        gone.is_some(),
-        "left running: {:?}",
-        processes_on_bus(&prefix)
-    );
-    let files: Vec<_> = bus_files(&prefix)
-        .into_iter()
-        .filter(|p| !is_persistent(p))
-        .collect();
-    assert!(files.is_empty(), "left behind: {files:?}");
-    remove_bus_files(&prefix);
+    assert_bus_clean(&prefix, Duration::from_secs(10));
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -440,13 +427,7 @@ fn a_console_without_a_supervisor_says_so_and_refuses_bad_requests_clearly() {
     drop(stalled);
 
     stop(&mut console, &log);
-    assert!(processes_on_bus(&prefix).is_empty());
-    let files: Vec<_> = bus_files(&prefix)
-        .into_iter()
-        .filter(|p| !is_persistent(p))
-        .collect();
-    assert!(files.is_empty(), "left behind: {files:?}");
-    remove_bus_files(&prefix);
+    assert_bus_clean(&prefix, Duration::ZERO);
     let _ = std::fs::remove_dir_all(&dir);
 }
 

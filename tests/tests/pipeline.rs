@@ -6,55 +6,12 @@ use std::time::Duration;
 use exo_shared::bus::Bus;
 use exo_shared::payload::actuator_event;
 use exo_shared::topics;
+use exo_tests::pipelines;
 use exo_tests::*;
 
 /// A pipeline file running the four services from the build directory.
 fn write_pipeline(dir: &Path, prefix: &str, acquire_args: &[&str]) -> std::path::PathBuf {
-    let b = |n: &str| bin(n).display().to_string();
-    let args = acquire_args
-        .iter()
-        .map(|a| format!("{a:?}"))
-        .collect::<Vec<_>>()
-        .join(", ");
-    let text = format!(
-        r#"
-[bus]
-prefix = "{prefix}"
-[supervisor]
-log_dir = "logs"
-ready_timeout_ms = 15000
-stop_grace_ms = 3000
-[[service]]
-name = "actuate"
-command = "{}"
-args = ["--board", "emulated"]
-restart = "on-failure"
-restart_delay_ms = 100
-[[service]]
-name = "predict"
-command = "{}"
-restart = "on-failure"
-restart_delay_ms = 100
-[[service]]
-name = "resample"
-command = "{}"
-restart = "on-failure"
-restart_delay_ms = 100
-[[service]]
-name = "acquire"
-command = "{}"
-args = [{args}]
-restart = "on-failure"
-restart_delay_ms = 100
-"#,
-        b("exo-actuate"),
-        b("exo-predict"),
-        b("exo-resample"),
-        b("exo-acquire"),
-    );
-    let p = dir.join("pipeline.toml");
-    std::fs::write(&p, text).unwrap();
-    p
+    pipelines::write(dir, prefix, &pipelines::standard(&[], acquire_args), "")
 }
 
 /// Counts of what an observer saw.
@@ -134,24 +91,7 @@ fn stop_and_check_clean(mut sup: Proc, prefix: &str, obs: Option<Observer>, logs
         status.unwrap().success(),
         "supervisor exit {status:?}:\n{log}"
     );
-    let left = eventually(Duration::from_secs(5), || {
-        let p = processes_on_bus(prefix);
-        p.is_empty().then_some(())
-    });
-    assert!(
-        left.is_some(),
-        "processes left on the bus: {:?}",
-        processes_on_bus(prefix)
-    );
-    let files: Vec<_> = bus_files(prefix)
-        .into_iter()
-        .filter(|p| !is_persistent(p))
-        .collect();
-    assert!(
-        files.is_empty(),
-        "shared memory / service files left behind: {files:?}"
-    );
-    remove_bus_files(prefix);
+    assert_bus_clean(prefix, Duration::from_secs(5));
 }
 
 fn start_supervisor(dir: &Path, prefix: &str, acquire_args: &[&str]) -> Proc {
@@ -249,13 +189,7 @@ fn main_job_prints_a_summary_with_predictions_and_assists() {
     assert!(counts["predictions"].as_u64().unwrap() > 1000, "{summary}");
     assert!(counts["commands"].as_u64().unwrap() > 0, "{summary}");
     assert!(summary["force"]["mae_n"].as_f64().is_some(), "{summary}");
-    assert!(processes_on_bus(&prefix).is_empty());
-    let files: Vec<_> = bus_files(&prefix)
-        .into_iter()
-        .filter(|p| !is_persistent(p))
-        .collect();
-    assert!(files.is_empty(), "left behind: {files:?}");
-    remove_bus_files(&prefix);
+    assert_bus_clean(&prefix, Duration::ZERO);
 }
 
 #[test]
@@ -284,18 +218,5 @@ fn ctrl_c_to_the_main_job_stops_everything() {
     let log = read(&dir.join("exo.log"));
     assert!(status.is_some_and(|s| s.success()), "{status:?}\n{log}");
     assert!(log.contains("== exo summary"), "{log}");
-    let gone = eventually(Duration::from_secs(5), || {
-        processes_on_bus(&prefix).is_empty().then_some(())
-    });
-    assert!(
-        gone.is_some(),
-        "left running: {:?}",
-        processes_on_bus(&prefix)
-    );
-    let files: Vec<_> = bus_files(&prefix)
-        .into_iter()
-        .filter(|p| !is_persistent(p))
-        .collect();
-    assert!(files.is_empty(), "left behind: {files:?}");
-    remove_bus_files(&prefix);
+    assert_bus_clean(&prefix, Duration::from_secs(5));
 }

@@ -124,20 +124,7 @@ fn stop_clean(mut sup: Proc, watch: Watch, prefix: &str, dir: &Path) {
         "supervisor: {st:?}\n{}",
         read(&dir.join("supervisor.log"))
     );
-    assert!(
-        eventually(Duration::from_secs(5), || processes_on_bus(prefix)
-            .is_empty()
-            .then_some(()))
-        .is_some(),
-        "left running: {:?}",
-        processes_on_bus(prefix)
-    );
-    let files: Vec<_> = bus_files(prefix)
-        .into_iter()
-        .filter(|p| !is_persistent(p))
-        .collect();
-    assert!(files.is_empty(), "left behind: {files:?}");
-    remove_bus_files(prefix);
+    assert_bus_clean(prefix, Duration::from_secs(5));
 }
 
 fn logs(dir: &Path) -> String {
@@ -335,6 +322,31 @@ fn estop_command_zeroes_the_motors_and_stays_latched_across_an_actuator_crash() 
             .iter()
             .any(|c| c.t_written_ns > t_clear)),
         "no assist after clear-estop\n{}",
+        read(&dir.join("logs/actuate.log"))
+    );
+
+    // Regression: an e-stop cleared locally (SIGUSR2) made the next e-stop command a no-op,
+    // because the actuator compared with the last control state instead of its own.
+    let (ok, text) = ctl(&prefix, &["estop"]);
+    assert!(ok, "{text}");
+    let t1 = exo_shared::clock::now_ns();
+    assert!(w.until(Duration::from_secs(2), |w| stopped(
+        w,
+        t1.saturating_sub(1_000_000_000)
+    )));
+    let actuate = status(&prefix)["services"][0]["pid"].as_u64().unwrap() as i32;
+    // SAFETY: kill(2) of a process this test's supervisor started.
+    unsafe { libc::kill(actuate, libc::SIGUSR2) };
+    std::thread::sleep(Duration::from_millis(300));
+    let (ok, text) = ctl(&prefix, &["estop"]);
+    assert!(ok, "{text}");
+    let t2 = exo_shared::clock::now_ns();
+    assert!(
+        w.until(Duration::from_secs(2), |w| stopped(
+            w,
+            t2.saturating_sub(50_000_000)
+        )),
+        "the e-stop command after a local clear did not stop the motors\n{}",
         read(&dir.join("logs/actuate.log"))
     );
     stop_clean(sup, w, &prefix, &dir);

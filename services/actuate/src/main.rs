@@ -32,7 +32,7 @@ use exo_actuate::config::ActuatorConfig;
 use exo_actuate::emulator::{Emulator, EmulatorConfig, EmulatorHandle};
 use exo_actuate::link::{self, BoardWriter, LinkError, LinkShared};
 use exo_actuate::protocol::{BoardConfig, status};
-use exo_actuate::scheduler::{Action, DROP_REASON_NAMES, Scheduler, safe_reason};
+use exo_actuate::scheduler::{Action, DROP_REASON_NAMES, Scheduler, State, safe_reason};
 use exo_shared::bus::{Bus, BusError, Pub};
 use exo_shared::payload::{ActuatorEvent, AssistCommand, actuator_event, flags, role, side};
 use exo_shared::{clock, logging, ready, shutdown::Shutdown, topics};
@@ -348,6 +348,7 @@ fn run(args: Args) -> Result<()> {
     let control_guard = ws
         .attach_notification(control.listener())
         .map_err(|e| anyhow!("attaching the control listener to the WaitSet: {e:?}"))?;
+    // What the last control state said about the e-stop (only its 1 → 0 clears one).
     let mut control_estop = false;
     ready::notify_ready();
     tracing::info!(
@@ -421,7 +422,13 @@ fn run(args: Args) -> Result<()> {
         }
         if let Some(c) = latest {
             let want = c.estop != 0;
-            if want && !control_estop {
+            let estopped = sched.state()
+                == (State::Latched {
+                    reason: safe_reason::ESTOP,
+                });
+            // Whatever cleared it meanwhile (SIGUSR2), a control state that says e-stop puts
+            // the e-stop back; only the control state's own 1 → 0 clears it.
+            if want && !estopped {
                 tracing::warn!(
                     seq = c.seq,
                     "e-stop (control command): motors off, latched until cleared"
