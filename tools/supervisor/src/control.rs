@@ -179,19 +179,18 @@ pub struct Agreement {
 #[derive(Debug, thiserror::Error)]
 pub enum ControlError {
     #[error(
-        "cannot reach the supervisor's control socket {path}: {source} (is the pipeline running \
+        "cannot reach the supervisor's control socket {path}: {source_error} (is the pipeline running \
          with this bus prefix? `exo-ctl --socket` or EXO_BUS_PREFIX select another)"
     )]
     Connect {
         path: PathBuf,
-        #[source]
-        source: std::io::Error,
+        // Shown in the message, so not a `#[source]` (a report would print it twice).
+        source_error: std::io::Error,
     },
-    #[error("control socket {path}: {source}")]
+    #[error("control socket {path}: {source_error}")]
     Io {
         path: PathBuf,
-        #[source]
-        source: std::io::Error,
+        source_error: std::io::Error,
     },
     #[error("control socket {path}: the supervisor closed the connection without an answer")]
     NoAnswer { path: PathBuf },
@@ -248,14 +247,14 @@ impl Client {
 
     /// Sends `req` and waits for the answer (one connection per request).
     pub fn request(&self, req: &Request) -> Result<Response, ControlError> {
-        let io = |source| ControlError::Io {
+        let io = |source_error| ControlError::Io {
             path: self.path.clone(),
-            source,
+            source_error,
         };
         let mut stream =
-            UnixStream::connect(&self.path).map_err(|source| ControlError::Connect {
+            UnixStream::connect(&self.path).map_err(|source_error| ControlError::Connect {
                 path: self.path.clone(),
-                source,
+                source_error,
             })?;
         stream.set_read_timeout(Some(self.timeout)).map_err(io)?;
         stream.set_write_timeout(Some(self.timeout)).map_err(io)?;
