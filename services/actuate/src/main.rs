@@ -545,6 +545,8 @@ fn run(args: Args) -> Result<()> {
     tracing::info!(
         predictions = c.predictions,
         duplicates = c.duplicates,
+        late_arrivals = c.late_arrivals,
+        out_of_order = c.out_of_order,
         shadow_ignored = c.shadow_ignored,
         stale = c.stale,
         swing_onsets = c.swing_onsets,

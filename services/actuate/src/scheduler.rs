@@ -9,7 +9,10 @@
 //! necessary timing"):
 //!
 //! * only `role == ACTIVE` predictions count, and only the first one per `frame_index`: during a
-//!   live swap two predictors publish the same frames;
+//!   live swap two predictors publish the same frames. Frames may arrive out of order (at a
+//!   handover the old predictor's last frame can come after the new one's first: iceoryx2 does
+//!   not order samples across publishers); one not yet acted on within the last
+//!   [`ACTED_WINDOW`] frames is still taken, an older one is ignored (`out_of_order`);
 //! * a prediction older than `max_prediction_age_ms` on arrival (now − `t_frame_ns`) never causes
 //!   an assist (`DROPPED`, [`drop_reason::STALE`]) and does not feed the watchdog;
 //! * a swing onset of a foot (`events & event::swing_onset(foot)`) asks for the motor to start at
@@ -78,6 +81,10 @@ pub mod acted {
 pub const MAX_PENDING: usize = 16;
 /// A planned send more than this far after the prediction arrived is refused.
 pub const MAX_LEAD_MS: u64 = 2_000;
+/// Frames back from the newest one taken within which a frame arriving late is still taken
+/// (once). 64 frames are 640 ms at 100 Hz, far beyond any `max_prediction_age_ms`: an older
+/// prediction could only be stale.
+pub const ACTED_WINDOW: u64 = 64;
 
 /// What the service must do.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -101,8 +108,10 @@ pub struct Counters {
     pub shadow_ignored: u64,
     /// Ignored: a second prediction of a frame already seen (overlapping predictors).
     pub duplicates: u64,
-    /// Ignored: a frame older than one already seen.
+    /// Ignored: a frame more than [`ACTED_WINDOW`] frames older than the newest one seen.
     pub out_of_order: u64,
+    /// Taken although a newer frame had been taken before (within [`ACTED_WINDOW`]).
+    pub late_arrivals: u64,
     /// Older than `max_prediction_age_ms` on arrival, or made from a frame with held values
     /// (`gap`).
     pub stale: u64,
@@ -166,7 +175,10 @@ pub struct Scheduler {
     min_interval_ns: u64,
     watchdog_ns: u64,
     mode: Mode,
+    /// The newest frame taken, and which of the [`ACTED_WINDOW`] frames up to it were taken
+    /// (bit `i` = frame `newest - i`).
     last_frame: Option<u64>,
+    acted_bits: u64,
     last_fresh_ns: u64,
     last_assist_ns: [Option<u64>; FEET],
     pending: [Option<AssistCommand>; MAX_PENDING],
@@ -191,6 +203,7 @@ impl Scheduler {
                 fresh: 0,
             },
             last_frame: None,
+            acted_bits: 0,
             last_fresh_ns: 0,
             last_assist_ns: [None; FEET],
             pending: [None; MAX_PENDING],
@@ -262,17 +275,34 @@ impl Scheduler {
             self.counters.shadow_ignored += 1;
             return;
         }
-        if let Some(last) = self.last_frame {
-            if p.frame_index == last {
-                self.counters.duplicates += 1;
-                return;
+        match self.last_frame {
+            Some(last) if p.frame_index <= last => {
+                let back = last - p.frame_index;
+                if back >= ACTED_WINDOW {
+                    self.counters.out_of_order += 1;
+                    return;
+                }
+                if self.acted_bits & (1 << back) != 0 {
+                    self.counters.duplicates += 1;
+                    return;
+                }
+                self.acted_bits |= 1 << back;
+                self.counters.late_arrivals += 1;
             }
-            if p.frame_index < last {
-                self.counters.out_of_order += 1;
-                return;
+            Some(last) => {
+                let ahead = p.frame_index - last;
+                self.acted_bits = if ahead >= ACTED_WINDOW {
+                    1
+                } else {
+                    (self.acted_bits << ahead) | 1
+                };
+                self.last_frame = Some(p.frame_index);
+            }
+            None => {
+                self.acted_bits = 1;
+                self.last_frame = Some(p.frame_index);
             }
         }
-        self.last_frame = Some(p.frame_index);
         self.check_watchdog(now_ns, emit);
 
         // A frame the resampler had to fill with held IMU values (a sensor went silent) is
@@ -750,6 +780,41 @@ mod tests {
     }
 
     #[test]
+    fn the_old_predictors_last_frame_arriving_after_the_new_ones_first_is_acted_on() {
+        // Regression (chaos run, seed 3): at a handover the new predictor's first active frame
+        // F can be received before the old one's last active frame F-1 (samples of two
+        // publishers are not ordered). F-1 was dropped as out of order: a frame with no
+        // acted-on prediction, and its swing onset lost.
+        let (mut s, mut sink, i) = active(&cfg());
+        let mut new = pred(i + 1, 0);
+        new.predictor_id = 8;
+        let old = pred(i, event::SWING_ONSET_LEFT);
+        s.on_prediction(arrival(&old), &new, &mut sink.f());
+        s.on_prediction(arrival(&old) + MS, &old, &mut sink.f());
+        let a = sink.take();
+        let acted: Vec<_> = events(&a, actuator_event::ACTED)
+            .iter()
+            .map(|e| (e.frame_index, e.predictor_id, e.status))
+            .collect();
+        let both = acted::FRESH | acted::ASSISTING;
+        assert_eq!(acted, vec![(i + 1, 8, both), (i, 7, both)]);
+        assert_eq!(s.counters().late_arrivals, 1);
+        assert_eq!(s.pending(), 1, "the late frame's onset is planned");
+        // Taken once: a second copy is a duplicate, and frames beyond the window are ignored.
+        s.on_prediction(arrival(&old) + 2 * MS, &old, &mut sink.f());
+        assert_eq!(s.counters().duplicates, 1);
+        let far = pred(i + 1 + ACTED_WINDOW, 0);
+        s.on_prediction(arrival(&far), &far, &mut sink.f());
+        let too_old = pred(i + 1, 0);
+        s.on_prediction(arrival(&far), &too_old, &mut sink.f());
+        assert_eq!(s.counters().out_of_order, 1);
+        // A frame skipped in between is still taken while inside the window.
+        let skipped = pred(i + 2, 0);
+        s.on_prediction(arrival(&far), &skipped, &mut sink.f());
+        assert_eq!(s.counters().late_arrivals, 2);
+    }
+
+    #[test]
     fn duplicate_frame_from_a_second_predictor_is_ignored() {
         let (mut s, mut sink, i) = active(&cfg());
         let p = pred(i, event::SWING_ONSET_LEFT);
@@ -757,12 +822,12 @@ mod tests {
         q.predictor_id = 8; // the swapped-in predictor, same frame
         s.on_prediction(arrival(&p), &p, &mut sink.f());
         s.on_prediction(arrival(&p) + MS, &q, &mut sink.f());
-        // An older frame from the slower predictor is ignored too.
+        // An older frame already taken from the first predictor is a duplicate too.
         let old = pred(i - 1, event::SWING_ONSET_LEFT);
         s.on_prediction(arrival(&p) + 2 * MS, &old, &mut sink.f());
         assert_eq!(s.pending(), 1);
-        assert_eq!(s.counters().duplicates, 1);
-        assert_eq!(s.counters().out_of_order, 1);
+        assert_eq!(s.counters().duplicates, 2);
+        assert_eq!(s.counters().out_of_order, 0);
         assert!(events(&sink.take(), actuator_event::DROPPED).is_empty());
         s.poll(p.t_target_ns - 80 * MS, &mut sink.f());
         let a = assists(&sink.take());
