@@ -339,6 +339,13 @@ pub fn finished(
     }
 }
 
+/// Whether the old predictor has published its last active frame (`from_frame - 1`) or later:
+/// any prediction at or after it from another process than the candidate `pid`. Until then the
+/// old process must not be stopped, or a frame it had not passed on yet is lost.
+pub fn old_caught_up(p: &Prediction, pid: u32, from_frame: u64) -> bool {
+    !from_pid(p, pid) && p.frame_index + 1 >= from_frame
+}
+
 /// Whether the candidate's predictions have taken over: role active at or after `from_frame`.
 pub fn took_over(p: &Prediction, pid: u32, from_frame: u64) -> bool {
     from_pid(p, pid) && p.role == role::ACTIVE && p.frame_index >= from_frame
@@ -357,6 +364,28 @@ mod tests {
         p.force[1][2] = toe;
         p.events = events;
         p
+    }
+
+    #[test]
+    fn the_old_predictor_is_not_stopped_before_its_last_active_frame() {
+        // Regression (chaos run, seed 3): the old process was stopped as soon as the
+        // candidate's first active frame was seen; when the old one lagged, the frame before
+        // the handover was never published.
+        let (old, new, from) = (100u32, 200u32, 50u64);
+        let mut p = pred(from - 2, 0.0, 0);
+        p.predictor_id = u64::from(old) << 32;
+        p.role = role::ACTIVE;
+        assert!(!old_caught_up(&p, new, from));
+        p.frame_index = from - 1;
+        assert!(old_caught_up(&p, new, from));
+        p.frame_index = from + 3;
+        p.role = role::SHADOW;
+        assert!(old_caught_up(&p, new, from));
+        // The candidate's own predictions never count as the old one's.
+        p.predictor_id = u64::from(new) << 32;
+        assert!(!old_caught_up(&p, new, from));
+        p.role = role::ACTIVE;
+        assert!(took_over(&p, new, from));
     }
 
     #[test]

@@ -14,8 +14,12 @@ use crate::pipeline::Pipeline;
 use crate::process::{self, Proc, ReadyCheck, SpawnRequest};
 use crate::swap::{
     AgreementMeter, ControlPlane, ModelChoice, SwapPhase, args_with, finished, from_pid,
-    model_name, model_of, took_over,
+    model_name, model_of, old_caught_up, took_over,
 };
+
+/// How long after the candidate's takeover the old predictor may take to publish its last
+/// active frame before it is stopped anyway.
+const OLD_CATCH_UP_MS: u64 = 1_000;
 
 /// Lines of the candidate's log quoted when it is refused.
 const REFUSAL_LINES: usize = 6;
@@ -44,6 +48,10 @@ struct SwapRun {
     started_ns: u64,
     /// The candidate's active predictions past the handover frame were seen.
     taken_over: bool,
+    /// When [`Self::taken_over`] was first seen.
+    taken_over_ns: Option<u64>,
+    /// The old predictor's prediction of the frame before the handover (or later) was seen.
+    old_caught_up: bool,
 }
 
 impl Live {
@@ -329,6 +337,8 @@ impl Supervisor {
                 rollback,
                 started_ns: clock::now_ns(),
                 taken_over: false,
+                taken_over_ns: None,
+                old_caught_up: false,
             });
         }
         Response::ok(message)
@@ -352,8 +362,12 @@ impl Supervisor {
                     }
                 }
                 SwapPhase::Handover { from_frame } => {
-                    if took_over(p, pid, from_frame) {
+                    if took_over(p, pid, from_frame) && !run.taken_over {
                         run.taken_over = true;
+                        run.taken_over_ns = Some(clock::now_ns());
+                    }
+                    if old_caught_up(p, pid, from_frame) {
+                        run.old_caught_up = true;
                     }
                 }
                 SwapPhase::Starting => {}
@@ -514,7 +528,21 @@ impl Supervisor {
                 }
             }
             SwapPhase::Handover { from_frame } => {
-                if run.taken_over {
+                // Stop the old process only once it has published its last active frame too
+                // (it may be a few frames behind the candidate); if it never does (it died or
+                // hangs), after OLD_CATCH_UP_MS: a prediction that late would be stale anyway.
+                let old_waited = run
+                    .taken_over_ns
+                    .is_some_and(|t| since(t) > Duration::from_millis(OLD_CATCH_UP_MS));
+                if run.taken_over && (run.old_caught_up || old_waited) {
+                    if !run.old_caught_up {
+                        tracing::warn!(
+                            service = %name,
+                            "the old predictor published nothing at or after frame {} within \
+                             {OLD_CATCH_UP_MS} ms of the takeover; stopping it anyway",
+                            from_frame.saturating_sub(1)
+                        );
+                    }
                     self.complete(run, from_frame, events);
                     return;
                 }
