@@ -62,6 +62,22 @@ pub struct LostRange {
     pub after: String,
 }
 
+/// Adds lost frame `k` to `ranges`: to the last run if it continues it, else as a new run (at
+/// most 20; `after` says what came before it).
+fn push_range(ranges: &mut Vec<LostRange>, k: u64, at_s: f64, after: impl FnOnce() -> String) {
+    let n = ranges.len();
+    match ranges.last_mut() {
+        Some(l) if l.last + 1 == k => l.last = k,
+        _ if n < 20 => ranges.push(LostRange {
+            first: k,
+            last: k,
+            at_s,
+            after: after(),
+        }),
+        _ => {}
+    }
+}
+
 /// The whole record.
 #[derive(Debug, Default)]
 pub struct Ledger {
@@ -90,6 +106,9 @@ pub struct Figures {
     /// Where they were (first and last frame index of each run of lost frames, at most 20),
     /// with the time since the start of the run.
     pub lost_other_ranges: Vec<LostRange>,
+    /// The first runs of frames lost across swaps, with where they were relative to the
+    /// handover and whether an active prediction of them was published at all.
+    pub lost_swap_ranges: Vec<LostRange>,
     /// Frames the actuator acted on more than once.
     pub duplicate_acted_frames: u64,
     /// Frames that had more than one active prediction (the actuator took the first).
@@ -223,6 +242,7 @@ impl Ledger {
             (0u64, 0u64, 0u64, 0u64, 0u64);
         let (mut dup, mut two) = (0u64, 0u64);
         let mut ranges: Vec<LostRange> = Vec::new();
+        let mut swap_ranges: Vec<LostRange> = Vec::new();
         // An outage starts after the last frame acted on before the kill: what a dying stage
         // had not passed on yet (it may have been starved for a while before the signal) is
         // lost with it.
@@ -264,23 +284,30 @@ impl Ledger {
                 });
             // A swap's window first: a loss there is never excused by a kill (the chaos loop
             // keeps kills out of swap windows).
+            let at_s = r.t_frame_ns.saturating_sub(t_start) as f64 / 1e9;
             if in_swap {
                 lost_swap += 1;
+                push_range(&mut swap_ranges, k, at_s, || {
+                    let h = self
+                        .handovers
+                        .iter()
+                        .min_by_key(|&&h| h.abs_diff(k))
+                        .copied()
+                        .unwrap_or(k);
+                    format!(
+                        "handover at frame {h}: {} frames {}; {} active prediction(s) of it \
+                         seen{}",
+                        h.abs_diff(k),
+                        if k < h { "before" } else { "after" },
+                        r.active_predictions,
+                        if r.gap { "; a held-value frame" } else { "" }
+                    )
+                });
             } else if in_outage {
                 lost_outage += 1;
             } else {
                 lost_other += 1;
-                let n = ranges.len();
-                match ranges.last_mut() {
-                    Some(l) if l.last + 1 == k => l.last = k,
-                    _ if n < 20 => ranges.push(LostRange {
-                        first: k,
-                        last: k,
-                        at_s: r.t_frame_ns.saturating_sub(t_start) as f64 / 1e9,
-                        after: self.before(k, r.t_frame_ns),
-                    }),
-                    _ => {}
-                }
+                push_range(&mut ranges, k, at_s, || self.before(k, r.t_frame_ns));
             }
         }
         let mut stale = Vec::new();
@@ -325,6 +352,7 @@ impl Ledger {
             frames_lost_in_outages: lost_outage,
             frames_lost_other: lost_other,
             lost_other_ranges: ranges,
+            lost_swap_ranges: swap_ranges,
             duplicate_acted_frames: dup,
             frames_with_two_active: two,
             assists: self.commands.len() as u64,
@@ -395,6 +423,15 @@ mod tests {
         assert_eq!(f.frames_lost_in_swaps, 1);
         assert_eq!(f.frames_lost_other, 0);
         assert_eq!(f.duplicate_acted_frames, 0);
+        assert_eq!(f.lost_swap_ranges.len(), 1);
+        let r = &f.lost_swap_ranges[0];
+        assert_eq!((r.first, r.last), (1205, 1205));
+        assert!(
+            r.after
+                .starts_with("handover at frame 1200: 5 frames after; 0 active"),
+            "{}",
+            r.after
+        );
     }
 
     #[test]

@@ -451,15 +451,20 @@ fn print_report(r: &Report) {
         "without an acted-on prediction: {} across swaps, {} during crash outages, {} other",
         f.frames_lost_in_swaps, f.frames_lost_in_outages, f.frames_lost_other
     );
-    if !f.lost_other_ranges.is_empty() {
-        println!(
-            "  other lost frames: {}",
-            f.lost_other_ranges
-                .iter()
-                .map(|l| format!("{}–{} at {:.1} s ({})", l.first, l.last, l.at_s, l.after))
-                .collect::<Vec<_>>()
-                .join(", ")
-        );
+    for (what, ranges) in [
+        ("across swaps", &f.lost_swap_ranges),
+        ("other", &f.lost_other_ranges),
+    ] {
+        if !ranges.is_empty() {
+            println!(
+                "  lost {what}: {}",
+                ranges
+                    .iter()
+                    .map(|l| format!("{}–{} at {:.1} s ({})", l.first, l.last, l.at_s, l.after))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+        }
     }
     println!(
         "duplicates      {} frames acted on twice ({} frames had two active predictions)",
