@@ -325,8 +325,8 @@ fn estop_command_zeroes_the_motors_and_stays_latched_across_an_actuator_crash() 
         read(&dir.join("logs/actuate.log"))
     );
 
-    // Regression: an e-stop cleared locally (SIGUSR2) made the next e-stop command a no-op,
-    // because the actuator compared with the last control state instead of its own.
+    // Regression: a local SIGUSR2 cleared the operator's e-stop while the status still said
+    // latched. Now it is ignored: no RESUMED, no assist, until clear-estop.
     let (ok, text) = ctl(&prefix, &["estop"]);
     assert!(ok, "{text}");
     let t1 = exo_shared::clock::now_ns();
@@ -337,7 +337,27 @@ fn estop_command_zeroes_the_motors_and_stays_latched_across_an_actuator_crash() 
     let actuate = status(&prefix)["services"][0]["pid"].as_u64().unwrap() as i32;
     // SAFETY: kill(2) of a process this test's supervisor started.
     unsafe { libc::kill(actuate, libc::SIGUSR2) };
-    std::thread::sleep(Duration::from_millis(300));
+    w.run_for(Duration::from_millis(1500));
+    let resumed: Vec<_> = w
+        .events_seen
+        .iter()
+        .filter(|e| e.kind == actuator_event::RESUMED && e.t_host_ns > t1)
+        .collect();
+    assert!(
+        resumed.is_empty(),
+        "SIGUSR2 released the e-stop: {resumed:?}"
+    );
+    assert!(
+        !w.commands_seen.iter().any(|c| c.t_written_ns > t1),
+        "assist after SIGUSR2 while the e-stop command is latched"
+    );
+    assert!(
+        read(&dir.join("logs/actuate.log")).contains("SIGUSR2 ignored"),
+        "{}",
+        read(&dir.join("logs/actuate.log"))
+    );
+    assert_eq!(status(&prefix)["estop"], true);
+    // Pressed again while latched: STOP is written again.
     let (ok, text) = ctl(&prefix, &["estop"]);
     assert!(ok, "{text}");
     let t2 = exo_shared::clock::now_ns();
@@ -346,7 +366,7 @@ fn estop_command_zeroes_the_motors_and_stays_latched_across_an_actuator_crash() 
             w,
             t2.saturating_sub(50_000_000)
         )),
-        "the e-stop command after a local clear did not stop the motors\n{}",
+        "a second e-stop command did not write STOP again\n{}",
         read(&dir.join("logs/actuate.log"))
     );
     stop_clean(sup, w, &prefix, &dir);

@@ -13,7 +13,8 @@
 //! * SIGINT / SIGTERM: STOP to the board, then exit 0. SIGUSR1 is an e-stop (STOP now, latched),
 //!   SIGUSR2 releases it. The same e-stop comes as a command through the supervisor
 //!   (`exo-ctl estop`, the console's button): the latched `estop` of the control state on
-//!   `exo/control`, whose listener wakes the control loop at once;
+//!   `exo/control`, whose listener wakes the control loop at once. Each such state writes STOP
+//!   (again, if latched); only `clear-estop` releases it, SIGUSR2 is ignored meanwhile;
 //! * every prediction the scheduler takes (the active one, first per frame) is published as an
 //!   `ACTED` event with its predictor, for observers that check "one acted-on prediction per
 //!   frame" across swaps and crashes.
@@ -32,7 +33,7 @@ use exo_actuate::config::ActuatorConfig;
 use exo_actuate::emulator::{Emulator, EmulatorConfig, EmulatorHandle};
 use exo_actuate::link::{self, BoardWriter, LinkError, LinkShared};
 use exo_actuate::protocol::{BoardConfig, status};
-use exo_actuate::scheduler::{Action, DROP_REASON_NAMES, Scheduler, State, safe_reason};
+use exo_actuate::scheduler::{Action, DROP_REASON_NAMES, Scheduler, safe_reason};
 use exo_shared::bus::{Bus, BusError, Pub};
 use exo_shared::payload::{ActuatorEvent, AssistCommand, actuator_event, flags, role, side};
 use exo_shared::{clock, logging, ready, shutdown::Shutdown, topics};
@@ -371,7 +372,14 @@ fn run(args: Args) -> Result<()> {
             sched.estop(clock::now_ns(), &mut |a| exec.run(a));
         }
         if estop_clear.swap(false, Ordering::Relaxed) {
-            if sched.clear_estop() {
+            if control_estop {
+                // The operator's e-stop (the supervisor's control state) is cleared only by
+                // the operator: a local signal must not release it behind the status's back.
+                tracing::warn!(
+                    "SIGUSR2 ignored: the e-stop is latched by the control state; clear it \
+                     with `exo-ctl clear-estop`"
+                );
+            } else if sched.clear_estop() {
                 tracing::info!(
                     resume_after = cfg.resume_after,
                     "e-stop cleared (SIGUSR2): assisting after fresh predictions"
@@ -422,19 +430,16 @@ fn run(args: Args) -> Result<()> {
         }
         if let Some(c) = latest {
             let want = c.estop != 0;
-            let estopped = sched.state()
-                == (State::Latched {
-                    reason: safe_reason::ESTOP,
-                });
-            // Whatever cleared it meanwhile (SIGUSR2), a control state that says e-stop puts
-            // the e-stop back; only the control state's own 1 → 0 clears it.
-            if want && !estopped {
+            // Every control state that says e-stop writes STOP again, latched or not (an
+            // operator pressing e-stop twice gets STOP twice); only the control state's own
+            // 1 → 0 clears it.
+            if want {
                 tracing::warn!(
                     seq = c.seq,
                     "e-stop (control command): motors off, latched until cleared"
                 );
                 sched.estop(clock::now_ns(), &mut |a| exec.run(a));
-            } else if !want && control_estop && sched.clear_estop() {
+            } else if control_estop && sched.clear_estop() {
                 tracing::info!(
                     resume_after = cfg.resume_after,
                     "e-stop cleared (control command): assisting after fresh predictions"
