@@ -15,6 +15,8 @@ use std::fmt::Write as _;
 
 use exo_predict::model::parse_cell_name;
 use exo_shared::payload::event;
+pub use exo_svg::esc;
+use exo_svg::{fmt_num, nice_step, polyline, simplify};
 
 use crate::timing::{TrialTiming, presses, quantile};
 use crate::trace::TrialRun;
@@ -23,42 +25,6 @@ const MEASURED: &str = "#1f5fa8";
 const PREDICTED: &str = "#d62728";
 const SWITCH: &str = "#1f77b4";
 const FONT: &str = r#"font-family="Helvetica, Arial, sans-serif" font-size="11""#;
-
-/// Escapes text for SVG.
-pub fn esc(s: &str) -> String {
-    s.replace('&', "&amp;")
-        .replace('<', "&lt;")
-        .replace('>', "&gt;")
-        .replace('"', "&quot;")
-}
-
-/// "Nice" tick step for a range `span` with about `n` ticks.
-fn nice_step(span: f64, n: f64) -> f64 {
-    let raw = (span / n).max(1e-9);
-    let mag = 10f64.powf(raw.log10().floor());
-    let f = raw / mag;
-    let nice = if f < 1.5 {
-        1.0
-    } else if f < 3.5 {
-        2.0
-    } else if f < 7.5 {
-        5.0
-    } else {
-        10.0
-    };
-    nice * mag
-}
-
-fn fmt_num(v: f64) -> String {
-    let r = (v * 1000.0).round() / 1000.0;
-    if r == 0.0 {
-        "0".into()
-    } else if r.fract() == 0.0 {
-        format!("{r:.0}")
-    } else {
-        format!("{r}")
-    }
-}
 
 /// A value label: 3 decimals below 1, 1 below 100, none above.
 fn label_num(v: f64) -> String {
@@ -69,57 +35,6 @@ fn label_num(v: f64) -> String {
     } else {
         format!("{v:.0}")
     }
-}
-
-/// Ramer–Douglas–Peucker: keeps the shape within `eps` pixels with far fewer points.
-fn simplify(p: &[(f64, f64)], eps: f64) -> Vec<(f64, f64)> {
-    if p.len() < 3 {
-        return p.to_vec();
-    }
-    let mut keep = vec![false; p.len()];
-    keep[0] = true;
-    keep[p.len() - 1] = true;
-    let mut stack = vec![(0usize, p.len() - 1)];
-    while let Some((a, b)) = stack.pop() {
-        if b <= a + 1 {
-            continue;
-        }
-        let ((x0, y0), (x1, y1)) = (p[a], p[b]);
-        let (dx, dy) = (x1 - x0, y1 - y0);
-        let len = (dx * dx + dy * dy).sqrt().max(1e-12);
-        let (mut best, mut dmax) = (a, -1.0);
-        for (i, &(x, y)) in p.iter().enumerate().take(b).skip(a + 1) {
-            let d = ((x - x0) * dy - (y - y0) * dx).abs() / len;
-            if d > dmax {
-                (best, dmax) = (i, d);
-            }
-        }
-        if dmax > eps {
-            keep[best] = true;
-            stack.push((a, best));
-            stack.push((best, b));
-        }
-    }
-    p.iter()
-        .zip(&keep)
-        .filter(|(_, k)| **k)
-        .map(|(q, _)| *q)
-        .collect()
-}
-
-fn polyline(out: &mut String, pts: &[(f64, f64)], color: &str, width: f64, dash: Option<&str>) {
-    let mut s = String::with_capacity(pts.len() * 12);
-    for (x, y) in pts {
-        let _ = write!(s, "{x:.1},{y:.1} ");
-    }
-    let dash = dash
-        .map(|d| format!(r#" stroke-dasharray="{d}""#))
-        .unwrap_or_default();
-    let _ = writeln!(
-        out,
-        r#"<polyline fill="none" stroke="{color}" stroke-width="{width}" stroke-linejoin="round"{dash} points="{}"/>"#,
-        s.trim_end()
-    );
 }
 
 /// Value axis: rounded range and step for values `lo..hi` with about `ticks` ticks.

@@ -2,6 +2,8 @@
 
 use std::fmt::Write as _;
 
+use exo_svg::esc;
+
 /// A histogram of durations (ns) as an SVG panel `w` × `h` px, titled `title`, x axis in ms.
 pub fn histogram(title: &str, values_ns: &[u64], w: f64, h: f64) -> String {
     let mut s = String::new();
@@ -10,7 +12,7 @@ pub fn histogram(title: &str, values_ns: &[u64], w: f64, h: f64) -> String {
         s,
         r##"<g><rect width="{w}" height="{h}" fill="white" stroke="#ccc"/><text x="{}" y="16" font-size="12" text-anchor="middle" font-family="sans-serif">{}</text>"##,
         w / 2.0,
-        escape(title)
+        esc(title)
     );
     if values_ns.is_empty() {
         let _ = write!(
@@ -95,12 +97,6 @@ pub fn grid(panels: &[String], cols: usize, w: f64, h: f64) -> String {
     }
     s.push_str("</svg>\n");
     s
-}
-
-fn escape(t: &str) -> String {
-    t.replace('&', "&amp;")
-        .replace('<', "&lt;")
-        .replace('>', "&gt;")
 }
 
 #[cfg(test)]

@@ -7,6 +7,7 @@ use std::fmt::Write as _;
 use anyhow::{Result, bail};
 use exo_shared::dataset::{IMU_SUFFIXES, Trial};
 use exo_shared::{FEET, MAX_CELLS, cell, side};
+use exo_svg::{decimate, esc, fmt_num, nice_step, polyline, simplify};
 
 const WIDTH: f64 = 1200.0;
 const LEFT: f64 = 78.0;
@@ -24,29 +25,6 @@ struct Panel {
     unit: &'static str,
     series: Vec<(String, &'static str, Vec<f64>)>,
     height: f64,
-}
-
-/// "Nice" tick step for a range spanning `span` with about `n` ticks.
-fn nice_step(span: f64, n: f64) -> f64 {
-    let raw = (span / n).max(1e-9);
-    let mag = 10f64.powf(raw.log10().floor());
-    let f = raw / mag;
-    let nice = if f < 1.5 {
-        1.0
-    } else if f < 3.5 {
-        2.0
-    } else if f < 7.5 {
-        5.0
-    } else {
-        10.0
-    };
-    nice * mag
-}
-
-fn esc(s: &str) -> String {
-    s.replace('&', "&amp;")
-        .replace('<', "&lt;")
-        .replace('>', "&gt;")
 }
 
 /// The SVG text of `trial` between `from_s` and `to_s` (defaults: the whole trial).
@@ -207,15 +185,7 @@ pub fn plot_trial(
                 .into_iter()
                 .map(|(x, v)| (xs(x), ys(v)))
                 .collect();
-            let mut pts = String::with_capacity(px.len() * 12);
-            for (x, y) in simplify(&px, 0.35) {
-                let _ = write!(pts, "{x:.1},{y:.1} ");
-            }
-            let _ = writeln!(
-                out,
-                r#"<polyline fill="none" stroke="{color}" stroke-width="1" stroke-linejoin="round" points="{}"/>"#,
-                pts.trim_end()
-            );
+            polyline(&mut out, &simplify(&px, 0.35), color, 1.0, None);
             if !name.is_empty() {
                 let ly = y + 44.0 + 13.0 * si as f64;
                 let lx = LEFT + plot_w + 8.0;
@@ -241,140 +211,4 @@ pub fn plot_trial(
     );
     out.push_str("</svg>\n");
     Ok(out)
-}
-
-fn fmt_num(v: f64) -> String {
-    let r = (v * 1000.0).round() / 1000.0;
-    if r == 0.0 {
-        "0".into()
-    } else if r.fract() == 0.0 {
-        format!("{r:.0}")
-    } else {
-        format!("{r}")
-    }
-}
-
-/// Keeps every point when there are few; otherwise the first, min, max and last of each pixel
-/// column, so peaks survive.
-fn decimate(ts: &[f64], vs: &[f64], columns: usize) -> Vec<(f64, f64)> {
-    if ts.len() <= 4 * columns.max(1) {
-        return ts.iter().copied().zip(vs.iter().copied()).collect();
-    }
-    let (t0, t1) = (ts[0], ts[ts.len() - 1]);
-    let mut out = Vec::with_capacity(4 * columns);
-    let mut i = 0;
-    for c in 0..columns {
-        let edge = t0 + (t1 - t0) * (c + 1) as f64 / columns as f64;
-        let start = i;
-        while i < ts.len() && (ts[i] <= edge || c + 1 == columns) {
-            i += 1;
-        }
-        if i == start {
-            continue;
-        }
-        let seg = start..i;
-        let (mut imin, mut imax) = (start, start);
-        for j in seg.clone() {
-            if vs[j] < vs[imin] {
-                imin = j;
-            }
-            if vs[j] > vs[imax] {
-                imax = j;
-            }
-        }
-        let mut idx = [start, imin, imax, i - 1];
-        idx.sort_unstable();
-        let mut last = usize::MAX;
-        for j in idx {
-            if j != last {
-                out.push((ts[j], vs[j]));
-                last = j;
-            }
-        }
-    }
-    out
-}
-
-/// Ramer–Douglas–Peucker: drops the points closer than `eps` pixels to the line through their
-/// kept neighbours (flat stretches shrink to a few points, the shape stays within `eps`).
-fn simplify(p: &[(f64, f64)], eps: f64) -> Vec<(f64, f64)> {
-    if p.len() < 3 {
-        return p.to_vec();
-    }
-    let mut keep = vec![false; p.len()];
-    keep[0] = true;
-    keep[p.len() - 1] = true;
-    let mut stack = vec![(0usize, p.len() - 1)];
-    while let Some((a, b)) = stack.pop() {
-        if b <= a + 1 {
-            continue;
-        }
-        let (x0, y0) = p[a];
-        let (x1, y1) = p[b];
-        let (dx, dy) = (x1 - x0, y1 - y0);
-        let len = (dx * dx + dy * dy).sqrt().max(1e-12);
-        let (mut best, mut dmax) = (a, -1.0);
-        for (i, &(x, y)) in p.iter().enumerate().take(b).skip(a + 1) {
-            let d = ((x - x0) * dy - (y - y0) * dx).abs() / len;
-            if d > dmax {
-                (best, dmax) = (i, d);
-            }
-        }
-        if dmax > eps {
-            keep[best] = true;
-            stack.push((a, best));
-            stack.push((best, b));
-        }
-    }
-    p.iter()
-        .zip(&keep)
-        .filter(|(_, k)| **k)
-        .map(|(q, _)| *q)
-        .collect()
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn decimation_keeps_extremes() {
-        let ts: Vec<f64> = (0..10_000).map(|i| i as f64 * 0.001).collect();
-        let mut vs = vec![0.0; ts.len()];
-        vs[5_003] = 9.0;
-        vs[7_777] = -4.0;
-        let d = decimate(&ts, &vs, 100);
-        assert!(d.len() <= 400);
-        assert!(d.iter().any(|p| p.1 == 9.0) && d.iter().any(|p| p.1 == -4.0));
-        assert!(d.windows(2).all(|w| w[0].0 < w[1].0));
-    }
-
-    #[test]
-    fn simplification_stays_close() {
-        let p: Vec<(f64, f64)> = (0..2000)
-            .map(|i| {
-                let x = i as f64 * 0.5;
-                (
-                    x,
-                    if (400.0..420.0).contains(&x) {
-                        50.0
-                    } else {
-                        (x * 0.01).sin()
-                    },
-                )
-            })
-            .collect();
-        let q = simplify(&p, 0.35);
-        assert!(q.len() < p.len() / 5, "{}", q.len());
-        assert!(q.iter().any(|v| v.1 == 50.0), "the spike survives");
-        assert_eq!(q.first(), p.first());
-        assert_eq!(q.last(), p.last());
-    }
-
-    #[test]
-    fn nice_steps() {
-        assert_eq!(nice_step(30.0, 10.0), 2.0);
-        assert_eq!(nice_step(900.0, 2.0), 500.0);
-        assert_eq!(nice_step(8.0, 4.0), 2.0);
-    }
 }
