@@ -7,10 +7,16 @@
 //!
 //! | bytes | field |
 //! |---|---|
-//! | 0..8 | magic `EXOREC1\0` |
+//! | 0..8 | magic `EXOREC2\0` (`EXOREC1\0`: the first version, without checksums) |
 //! | 8..12 | record size, u32 LE |
-//! | 12..16 | reserved (0) |
+//! | 12..16 | `EXOREC2`: CRC-32 (IEEE) of the 64 header bytes with these 4 zeroed, u32 LE; `EXOREC1`: 0 |
 //! | 16..64 | payload type name (`exo::ImuSample.v1`), NUL-padded |
+//!
+//! In an `EXOREC2` file each record is followed by the CRC-32 of its bytes, u32 LE; `EXOREC1`
+//! files (bare records, no header checksum) still read. A record whose checksum does not match
+//! (a bad SD card, a flipped bit) is skipped and reported with its byte offset; the records
+//! around it are kept. A damaged header is refused, naming its byte: a damaged `EXOREC2` magic
+//! that reads `EXOREC1` is caught by its non-zero bytes 12..16.
 //!
 //! The writer appends and flushes on a cadence; a session cut by a crash or power loss is
 //! readable up to the last flush: a partial record at the end is ignored (and reported).
@@ -23,10 +29,14 @@ use iceoryx2::prelude::ZeroCopySend;
 
 use crate::payload::{Frame, ImuSample, PlantarSample, type_name_of};
 
-/// File magic.
-pub const MAGIC: &[u8; 8] = b"EXOREC1\0";
+/// File magic of the files written (records with checksums).
+pub const MAGIC: &[u8; 8] = b"EXOREC2\0";
+/// File magic of the first version (bare records), still read.
+pub const MAGIC_V1: &[u8; 8] = b"EXOREC1\0";
 /// Header length.
 pub const HEADER_LEN: usize = 64;
+/// Bytes of a record's checksum.
+pub const CRC_LEN: usize = 4;
 
 /// A recording that could not be read or written.
 #[derive(Debug, thiserror::Error)]
@@ -68,6 +78,8 @@ impl<T: Pod + ZeroCopySend> StreamWriter<T> {
         let name = type_name.as_bytes();
         let n = name.len().min(HEADER_LEN - 16);
         h[16..16 + n].copy_from_slice(&name[..n]);
+        let crc = header_crc(&h);
+        h[12..16].copy_from_slice(&crc.to_le_bytes());
         w.write_all(&h).map_err(io)?;
         Ok(Self {
             path: path.to_path_buf(),
@@ -80,8 +92,11 @@ impl<T: Pod + ZeroCopySend> StreamWriter<T> {
     /// Appends one record (buffered).
     pub fn push(&mut self, v: &T) -> Result<(), RecordingError> {
         self.records += 1;
+        let bytes = bytemuck::bytes_of(v);
+        let crc = crc32fast::hash(bytes);
         self.w
-            .write_all(bytemuck::bytes_of(v))
+            .write_all(bytes)
+            .and_then(|()| self.w.write_all(&crc.to_le_bytes()))
             .map_err(|source| RecordingError::Io {
                 path: self.path.clone(),
                 source,
@@ -104,11 +119,17 @@ impl<T: Pod + ZeroCopySend> StreamWriter<T> {
 }
 
 /// What [`read_stream`] found besides the records.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
 pub struct StreamInfo {
     pub type_name: String,
+    /// Whether the records carry checksums (an `EXOREC2` file).
+    pub checksummed: bool,
     /// Bytes of a partial last record (a cut recording), ignored.
     pub trailing_bytes: usize,
+    /// Records skipped because their checksum did not match.
+    pub corrupt_records: usize,
+    /// Byte offset (in the file) of the first of them.
+    pub first_corrupt_offset: Option<usize>,
 }
 
 /// Reads every complete record of a stream file whose header must name `T`'s type name and
@@ -135,12 +156,21 @@ pub fn read_stream<T: Pod + ZeroCopySend>(
             format!("file ends inside the {HEADER_LEN}-byte header"),
         ));
     }
-    if &bytes[..8] != MAGIC {
-        return Err(ferr(
-            0,
-            format!("magic {:?}, expected {:?}", &bytes[..8], MAGIC),
-        ));
-    }
+    let checksummed = match &bytes[..8] {
+        m if m == MAGIC => true,
+        m if m == MAGIC_V1 => false,
+        m => {
+            return Err(ferr(
+                0,
+                format!(
+                    "magic {:?}, expected {:?} (or {:?})",
+                    String::from_utf8_lossy(m),
+                    String::from_utf8_lossy(MAGIC),
+                    String::from_utf8_lossy(MAGIC_V1)
+                ),
+            ));
+        }
+    };
     let size = u32::from_le_bytes(bytes[8..12].try_into().unwrap()) as usize;
     if size != core::mem::size_of::<T>() {
         return Err(ferr(
@@ -163,18 +193,62 @@ pub fn read_stream<T: Pod + ZeroCopySend>(
             format!("payload type {name:?}, expected {type_name:?}"),
         ));
     }
+    let stored = u32::from_le_bytes(bytes[12..16].try_into().unwrap());
+    if checksummed {
+        let want = header_crc(&bytes[..HEADER_LEN]);
+        if stored != want {
+            return Err(ferr(
+                12,
+                format!("header checksum {stored:#010x}, expected {want:#010x}: a damaged header"),
+            ));
+        }
+    } else if stored != 0 {
+        return Err(ferr(
+            12,
+            format!(
+                "bytes 12..16 are {stored:#010x} in an EXOREC1 header (always 0 there): a damaged \
+                 EXOREC2 header?"
+            ),
+        ));
+    }
     let body = &bytes[HEADER_LEN..];
-    let n = body.len() / size;
-    let records = (0..n)
-        .map(|i| bytemuck::pod_read_unaligned::<T>(&body[i * size..(i + 1) * size]))
-        .collect();
-    Ok((
-        records,
-        StreamInfo {
-            type_name: name,
-            trailing_bytes: body.len() % size,
-        },
-    ))
+    let stride = size + if checksummed { CRC_LEN } else { 0 };
+    let n = body.len() / stride;
+    let mut records = Vec::with_capacity(n);
+    let mut info = StreamInfo {
+        type_name: name,
+        checksummed,
+        trailing_bytes: body.len() % stride,
+        corrupt_records: 0,
+        first_corrupt_offset: None,
+    };
+    for i in 0..n {
+        let rec = &body[i * stride..i * stride + size];
+        if checksummed {
+            let stored = u32::from_le_bytes(
+                body[i * stride + size..(i + 1) * stride]
+                    .try_into()
+                    .unwrap(),
+            );
+            if crc32fast::hash(rec) != stored {
+                info.corrupt_records += 1;
+                info.first_corrupt_offset
+                    .get_or_insert(HEADER_LEN + i * stride);
+                continue;
+            }
+        }
+        records.push(bytemuck::pod_read_unaligned::<T>(rec));
+    }
+    Ok((records, info))
+}
+
+/// The CRC-32 of a 64-byte header with its checksum field (bytes 12..16) taken as zero.
+fn header_crc(h: &[u8]) -> u32 {
+    let mut c = crc32fast::Hasher::new();
+    c.update(&h[..12]);
+    c.update(&[0; 4]);
+    c.update(&h[16..HEADER_LEN]);
+    c.finalize()
 }
 
 /// `session.toml`.
@@ -207,6 +281,23 @@ pub struct Session {
     pub frames: Vec<Frame>,
     /// Bytes of partial records at the end of the files (a cut recording).
     pub trailing_bytes: usize,
+    /// Records skipped for a checksum mismatch, per file, with the first one's byte offset.
+    pub corrupt: Vec<(PathBuf, usize, usize)>,
+}
+
+impl Session {
+    /// One line per stream file with corrupt records, for a warning (empty when none).
+    pub fn corrupt_summary(&self) -> Vec<String> {
+        self.corrupt
+            .iter()
+            .map(|(p, n, first)| {
+                format!(
+                    "{}: {n} record(s) with a wrong checksum skipped, the first at byte {first}",
+                    p.display()
+                )
+            })
+            .collect()
+    }
 }
 
 /// Reads a session directory.
@@ -218,20 +309,23 @@ pub fn read_session(dir: &Path) -> Result<Session, RecordingError> {
         offset: e.span().map_or(0, |s| s.start),
         detail: e.message().to_string(),
     })?;
-    let (imu, a) = read_stream::<ImuSample>(&dir.join(IMU_FILE))?;
-    let (plantar, b) = read_stream::<PlantarSample>(&dir.join(PLANTAR_FILE))?;
+    let imu_path = dir.join(IMU_FILE);
+    let plantar_path = dir.join(PLANTAR_FILE);
     let frames_path = dir.join(FRAMES_FILE);
+    let (imu, a) = read_stream::<ImuSample>(&imu_path)?;
+    let (plantar, b) = read_stream::<PlantarSample>(&plantar_path)?;
     let (frames, c) = if frames_path.exists() {
         read_stream::<Frame>(&frames_path)?
     } else {
-        (
-            Vec::new(),
-            StreamInfo {
-                type_name: String::new(),
-                trailing_bytes: 0,
-            },
-        )
+        (Vec::new(), StreamInfo::default())
     };
+    let corrupt = [(imu_path, &a), (plantar_path, &b), (frames_path, &c)]
+        .into_iter()
+        .filter_map(|(p, i)| {
+            i.first_corrupt_offset
+                .map(|first| (p, i.corrupt_records, first))
+        })
+        .collect();
     Ok(Session {
         dir: dir.to_path_buf(),
         meta,
@@ -239,6 +333,7 @@ pub fn read_session(dir: &Path) -> Result<Session, RecordingError> {
         plantar,
         frames,
         trailing_bytes: a.trailing_bytes + b.trailing_bytes + c.trailing_bytes,
+        corrupt,
     })
 }
 
@@ -253,6 +348,52 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> RecordingError + '_ {
 mod tests {
     use super::*;
     use bytemuck::Zeroable;
+
+    #[test]
+    fn a_flipped_bit_skips_that_record_only_and_files_without_checksums_still_read() {
+        let d = std::env::temp_dir().join(format!("exo-rec-crc-{}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        let p = d.join("imu.bin");
+        let mut w = StreamWriter::<ImuSample>::create(&p).unwrap();
+        for i in 0..5 {
+            let mut s = ImuSample::zeroed();
+            s.seq = i;
+            w.push(&s).unwrap();
+        }
+        w.flush().unwrap();
+        drop(w);
+        let mut bytes = std::fs::read(&p).unwrap();
+        let stride = 72 + CRC_LEN;
+        bytes[HEADER_LEN + 2 * stride + 10] ^= 0x04;
+        std::fs::write(&p, &bytes).unwrap();
+        let (v, info) = read_stream::<ImuSample>(&p).unwrap();
+        assert_eq!(v.iter().map(|s| s.seq).collect::<Vec<_>>(), [0, 1, 3, 4]);
+        assert_eq!(info.corrupt_records, 1);
+        assert_eq!(info.first_corrupt_offset, Some(HEADER_LEN + 2 * stride));
+        // The same records in the first version of the format: EXOREC1, bare records.
+        let mut old = bytes[..HEADER_LEN].to_vec();
+        old[..8].copy_from_slice(MAGIC_V1);
+        // A damaged EXOREC2 magic that reads EXOREC1 is caught by its header checksum field.
+        std::fs::write(&p, [&old[..], &bytes[HEADER_LEN..]].concat()).unwrap();
+        let e = read_stream::<ImuSample>(&p).unwrap_err().to_string();
+        assert!(e.contains("byte 12") && e.contains("EXOREC1"), "{e}");
+        old[12..16].fill(0);
+        for i in 0..5 {
+            let mut s = ImuSample::zeroed();
+            s.seq = i;
+            old.extend_from_slice(bytemuck::bytes_of(&s));
+        }
+        std::fs::write(&p, &old).unwrap();
+        let (v, info) = read_stream::<ImuSample>(&p).unwrap();
+        assert_eq!(v.len(), 5);
+        assert!(!info.checksummed);
+        // Another magic is refused at byte 0.
+        old[6] = b'9';
+        std::fs::write(&p, &old).unwrap();
+        let e = read_stream::<ImuSample>(&p).unwrap_err().to_string();
+        assert!(e.contains("byte 0") && e.contains("EXOREC9"), "{e}");
+        let _ = std::fs::remove_dir_all(&d);
+    }
 
     #[test]
     fn roundtrip_and_cut_file() {
@@ -276,7 +417,8 @@ mod tests {
         std::fs::write(&p, &bytes[..bytes.len() - 30]).unwrap();
         let (v, info) = read_stream::<ImuSample>(&p).unwrap();
         assert_eq!(v.len(), 9);
-        assert_eq!(info.trailing_bytes, 72 - 30);
+        assert_eq!(info.trailing_bytes, 72 + CRC_LEN - 30);
+        assert!(info.checksummed);
         // another payload type
         let e = read_stream::<crate::payload::PlantarSample>(&p)
             .unwrap_err()

@@ -1,13 +1,14 @@
-//! Property tests of the recording format (`exo_shared::recording`, EXOREC1 stream files):
+//! Property tests of the recording format (`exo_shared::recording`, EXOREC2 stream files):
 //! what is written reads back; a file cut at any byte reads up to its last complete record and
-//! never loses one; a corrupted header is a clear error naming the byte; nothing panics.
+//! never loses one; a corrupted header is a clear error naming the byte; a flipped bit in a
+//! record skips that record only; nothing panics.
 
 use std::path::PathBuf;
 
 use exo_shared::payload::{Frame, ImuSample, PlantarSample};
 use exo_shared::recording::{
-    HEADER_LEN, IMU_FILE, META_FILE, PLANTAR_FILE, RecordingError, StreamWriter, read_session,
-    read_stream,
+    CRC_LEN, HEADER_LEN, IMU_FILE, META_FILE, PLANTAR_FILE, RecordingError, StreamWriter,
+    read_session, read_stream,
 };
 use proptest::prelude::*;
 
@@ -22,6 +23,8 @@ fn config() -> ProptestConfig {
 }
 
 const SIZE: usize = core::mem::size_of::<ImuSample>();
+/// A record and its checksum.
+const STRIDE: usize = SIZE + CRC_LEN;
 
 fn temp_file() -> PathBuf {
     use std::sync::atomic::{AtomicU32, Ordering};
@@ -74,7 +77,7 @@ proptest! {
     #[test]
     fn written_records_read_back(recs in records()) {
         let (p, bytes) = write(&recs);
-        prop_assert_eq!(bytes.len(), HEADER_LEN + recs.len() * SIZE);
+        prop_assert_eq!(bytes.len(), HEADER_LEN + recs.len() * STRIDE);
         let (back, info) = read_stream::<ImuSample>(&p).unwrap();
         cleanup(&p);
         prop_assert!(same(&back, &recs));
@@ -96,9 +99,10 @@ proptest! {
             prop_assert!(msg.contains("imu.bin") && msg.contains("header"), "{}", msg);
         } else {
             let (back, info) = r.unwrap();
-            let complete = (cut - HEADER_LEN) / SIZE;
+            let complete = (cut - HEADER_LEN) / STRIDE;
             prop_assert!(same(&back, &recs[..complete]), "lost or changed records");
-            prop_assert_eq!(info.trailing_bytes, (cut - HEADER_LEN) % SIZE);
+            prop_assert_eq!(info.trailing_bytes, (cut - HEADER_LEN) % STRIDE);
+            prop_assert_eq!(info.corrupt_records, 0);
         }
     }
 
@@ -114,26 +118,46 @@ proptest! {
         let r = read_stream::<ImuSample>(&p);
         cleanup(&p);
         let name_len = exo_shared::payload::type_name_of::<ImuSample>().len();
-        // bytes 12..16 are reserved and the name's NUL padding after its terminator is not
-        // read: changing them changes nothing
-        let ignored = (12..16).contains(&at) || at > 16 + name_len;
-        match r {
-            Ok((back, _)) => {
-                prop_assert!(ignored, "a corrupted header byte {} was accepted", at);
-                prop_assert!(same(&back, &recs));
-            }
-            Err(e) => {
-                prop_assert!(!ignored, "byte {} is not read, yet: {}", at, e);
-                let msg = e.to_string();
-                let RecordingError::Format { offset, .. } = e else {
-                    return Err(TestCaseError::fail(format!("not a format error: {msg}")));
-                };
-                // the error points at the field holding the byte
-                let field = if at < 8 { 0 } else if at < 12 { 8 } else { 16 };
-                prop_assert_eq!(offset, field, "{}", msg);
-                prop_assert!(msg.contains(&format!("byte {field}")) && msg.contains("imu.bin"), "{}", msg);
-            }
-        }
+        // Every header byte is read: the fields, and the rest through the header checksum.
+        let e = r.expect_err("a corrupted header byte was accepted");
+        let msg = e.to_string();
+        let RecordingError::Format { offset, .. } = e else {
+            return Err(TestCaseError::fail(format!("not a format error: {msg}")));
+        };
+        // The error points at the field holding the byte; a magic damaged into EXOREC1's
+        // fails at the checksum field (non-zero there), a byte past the name's NUL at the
+        // header checksum.
+        let became_v1 = at < 8 && bytes[..8] == *exo_shared::recording::MAGIC_V1;
+        let field = match at {
+            _ if became_v1 => 12,
+            0..8 => 0,
+            8..12 => 8,
+            12..16 => 12,
+            a if a <= 16 + name_len => 16,
+            _ => 12,
+        };
+        prop_assert_eq!(offset, field, "{}", msg);
+        prop_assert!(msg.contains(&format!("byte {field}")) && msg.contains("imu.bin"), "{}", msg);
+    }
+
+    #[test]
+    fn a_flipped_bit_in_a_record_skips_that_record_only(
+        recs in records().prop_filter("some records", |r| !r.is_empty()),
+        at in any::<usize>(),
+        bit in 0u8..8,
+    ) {
+        let (p, mut bytes) = write(&recs);
+        let at = HEADER_LEN + at % (recs.len() * STRIDE);
+        bytes[at] ^= 1 << bit;
+        std::fs::write(&p, &bytes).unwrap();
+        let (back, info) = read_stream::<ImuSample>(&p).unwrap();
+        cleanup(&p);
+        let hit = (at - HEADER_LEN) / STRIDE;
+        let mut expect = recs.clone();
+        expect.remove(hit);
+        prop_assert!(same(&back, &expect), "record {} should be the only one skipped", hit);
+        prop_assert_eq!(info.corrupt_records, 1);
+        prop_assert_eq!(info.first_corrupt_offset, Some(HEADER_LEN + hit * STRIDE));
     }
 
     #[test]
@@ -152,7 +176,10 @@ proptest! {
         cleanup(&p);
         if prefix_header {
             let (v, info) = imu.unwrap();
-            prop_assert_eq!(v.len() * SIZE + info.trailing_bytes, data.len());
+            prop_assert_eq!(
+                (v.len() + info.corrupt_records) * STRIDE + info.trailing_bytes,
+                data.len()
+            );
             // another payload type is refused at the type name
             prop_assert!(plantar.unwrap_err().to_string().contains("byte"));
             prop_assert!(frames.is_err());

@@ -114,6 +114,32 @@ fn recorded_run_exports_to_a_dataset_and_replays_to_the_same_frames() {
     assert_eq!(t.force_mask, 0b111 | (0b111 << exo_shared::MAX_CELLS));
     assert!(t.len() > 500, "rows {}", t.len());
 
+    // a flipped bit (a bad SD card): that record is skipped and named, the rest exported
+    let broken = dir.join("broken");
+    std::fs::create_dir_all(&broken).unwrap();
+    for f in ["session.toml", "imu.bin", "plantar.bin", "frames.bin"] {
+        std::fs::copy(live.join(f), broken.join(f)).unwrap();
+    }
+    let stride = std::mem::size_of::<exo_shared::payload::ImuSample>() + 4;
+    let at = exo_shared::recording::HEADER_LEN + 100 * stride;
+    let mut bytes = std::fs::read(broken.join("imu.bin")).unwrap();
+    bytes[at + 20] ^= 0x10;
+    std::fs::write(broken.join("imu.bin"), &bytes).unwrap();
+    assert_eq!(read_session(&broken).unwrap().imu.len(), s1.imu.len() - 1);
+    let out = std::process::Command::new(bin("exo-record"))
+        .args(["export", "--session", broken.to_str().unwrap(), "--out"])
+        .arg(dir.join("dataset-broken"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains(&format!(
+            "imu.bin: 1 record(s) with a wrong checksum skipped, the first at byte {at}"
+        )),
+        "{err}"
+    );
+
     // cut into trials, the trainer takes it
     let ds3 = dir.join("dataset3");
     let out = std::process::Command::new(bin("exo-record"))

@@ -241,6 +241,9 @@ fn run(args: Args) -> anyhow::Result<()> {
             let dir = args.session.as_ref().expect("clap requires --session");
             let session = exo_shared::recording::read_session(dir)
                 .with_context(|| format!("reading the recording {}", dir.display()))?;
+            for line in session.corrupt_summary() {
+                tracing::warn!("{line}");
+            }
             let mut raw = exo_resample::merge_by_receipt(&session.imu, &session.plantar);
             exo_resample::shift_for_replay(&mut raw, start);
             (

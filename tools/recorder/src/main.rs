@@ -159,6 +159,9 @@ fn run(args: Args) -> anyhow::Result<()> {
                     s.trailing_bytes
                 );
             }
+            for line in s.corrupt_summary() {
+                eprintln!("exo-record: {line}");
+            }
             if trial_seconds.is_some_and(|t| !(t >= 1.0 && t.is_finite())) {
                 anyhow::bail!("--trial-seconds must be at least 1");
             }
