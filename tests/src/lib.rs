@@ -114,6 +114,11 @@ pub fn remove_bus_files(prefix: &str) {
             let _ = std::fs::remove_dir_all(&p);
         } else {
             let _ = std::fs::remove_file(&p);
+            // A node's directory is named by its id, not the prefix: once its files are gone,
+            // remove it too (remove_dir refuses a directory that is not empty).
+            if let Some(dir) = p.parent().filter(|d| d.starts_with("/tmp/iceoryx2/nodes/")) {
+                let _ = std::fs::remove_dir(dir);
+            }
         }
     }
     let _ = std::fs::remove_file(exo_supervisor::control::default_socket_path(prefix));

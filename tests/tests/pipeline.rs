@@ -189,6 +189,9 @@ fn main_job_prints_a_summary_with_predictions_and_assists() {
     assert!(counts["predictions"].as_u64().unwrap() > 1000, "{summary}");
     assert!(counts["commands"].as_u64().unwrap() > 0, "{summary}");
     assert!(summary["force"]["mae_n"].as_f64().is_some(), "{summary}");
+    // Regression: every run left its prefix's iceoryx2 node counter segment in /dev/shm.
+    let left = exo_tests::bus_files(&prefix);
+    assert!(left.is_empty(), "the main job left bus files: {left:?}");
     assert_bus_clean(&prefix, Duration::ZERO);
 }
 

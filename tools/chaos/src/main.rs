@@ -369,6 +369,11 @@ fn run(args: Args) -> Result<bool> {
     for (name, e) in &stop.errors {
         eprintln!("exo-chaos: stopping {name}: {e}");
     }
+    // Our observers' node last; then nothing of the bus is left in /dev/shm.
+    drop((frames, predictions, commands, events, bus));
+    if let Err(e) = exo_supervisor::nodes::remove_idle_bus(&prefix) {
+        tracing::debug!("{e}");
+    }
 
     let figures = ledger.figures(MAX_AGE_NS, 1_000 * MS);
     let mut failures = Vec::new();

@@ -169,6 +169,12 @@ fn run(args: Args) -> anyhow::Result<()> {
     for (name, e) in &report.errors {
         eprintln!("exo: stopping {name}: {e}");
     }
+    // Our observers' node last; then nothing of the bus is left in /dev/shm.
+    drop(obs);
+    drop(bus);
+    if let Err(e) = exo_supervisor::nodes::remove_idle_bus(&prefix) {
+        tracing::debug!("{e}");
+    }
     Ok(())
 }
 

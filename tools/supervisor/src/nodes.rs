@@ -64,3 +64,35 @@ pub fn clean_dead_nodes(prefix: &str) -> Result<NodeSweep, SupervisorError> {
     })?;
     Ok(sweep)
 }
+
+/// Removes the node counter segment iceoryx2 keeps per bus prefix (`/dev/shm/<prefix>…global_mgmt`,
+/// see `exo_shared::access`) when no node of the bus is left, alive or dead: what a clean run
+/// leaves behind otherwise, one file per prefix. Call it last, after dropping every node of this
+/// process. Returns the segments removed; with any node left it removes nothing.
+pub fn remove_idle_bus(prefix: &str) -> Result<Vec<std::path::PathBuf>, SupervisorError> {
+    let config = exo_shared::bus::config_for(prefix)?;
+    let mut nodes = 0usize;
+    Node::<ipc::Service>::list(&config, |_| {
+        nodes += 1;
+        CallbackProgression::Continue
+    })
+    .map_err(|e| SupervisorError::NodeList {
+        prefix: prefix.to_string(),
+        detail: e.to_string(),
+    })?;
+    let mut removed = Vec::new();
+    if nodes > 0 {
+        return Ok(removed);
+    }
+    let Ok(dir) = std::fs::read_dir(exo_shared::access::SHM_DIR) else {
+        return Ok(removed);
+    };
+    for entry in dir.flatten() {
+        if exo_shared::access::is_global_segment(&entry.file_name().to_string_lossy(), prefix)
+            && std::fs::remove_file(entry.path()).is_ok()
+        {
+            removed.push(entry.path());
+        }
+    }
+    Ok(removed)
+}

@@ -546,6 +546,12 @@ impl Supervisor {
         report.nodes = clean_dead_nodes(&self.pipeline.bus_prefix).map_err(|e| e.to_string());
         // Our own node last (it is alive: the sweep leaves it); dropping it removes it cleanly.
         self.live = None;
+        // The bus's node counter segment, if no node is left (observers of the caller keep it).
+        if let Ok(removed) = crate::nodes::remove_idle_bus(&self.pipeline.bus_prefix) {
+            for p in removed {
+                tracing::debug!("removed {}", p.display());
+            }
+        }
         match &report.nodes {
             Ok(s) if s.removed > 0 || s.failed > 0 => {
                 tracing::info!(
