@@ -49,6 +49,41 @@ pub struct ActuatorConfig {
     pub resume_after: u32,
     pub board_watchdog_ms: u32,
     pub time_sync_interval_ms: u32,
+    /// The built-in board of `--board emulated` (ignored with a real board).
+    pub emulated_board: EmulatedBoard,
+}
+
+/// `[emulated_board]`: how the built-in board behaves, to try the controller against a slower
+/// actuator or a noisy serial link before the real board exists.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EmulatedBoard {
+    /// Response time, ASSIST arrival → motor start, ms (default: the `t_dr_ms` in use).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub t_dr_ms: Option<u32>,
+    /// STATUS period, ms.
+    pub status_interval_ms: u32,
+    /// Battery voltage reported in STATUS, mV.
+    pub battery_mv: u32,
+    /// Link faults, 0 = off: drop every Nth byte from the host …
+    pub rx_drop_every: u32,
+    /// … flip a bit of every Nth byte from the host …
+    pub rx_flip_every: u32,
+    /// … send garbage (with a false sync word) before every Nth frame to the host.
+    pub tx_garbage_every: u32,
+}
+
+impl Default for EmulatedBoard {
+    fn default() -> Self {
+        Self {
+            t_dr_ms: None,
+            status_interval_ms: 100,
+            battery_mv: 24_000,
+            rx_drop_every: 0,
+            rx_flip_every: 0,
+            tx_garbage_every: 0,
+        }
+    }
 }
 
 impl Default for ActuatorConfig {
@@ -68,6 +103,7 @@ impl Default for ActuatorConfig {
             resume_after: 3,
             board_watchdog_ms: 250,
             time_sync_interval_ms: 100,
+            emulated_board: EmulatedBoard::default(),
         }
     }
 }
@@ -213,6 +249,37 @@ impl ActuatorConfig {
                      board alive; the protocol allows at most 5000)"
                 ),
             ));
+        }
+        let e = &self.emulated_board;
+        if let Some(t) = e.t_dr_ms {
+            range_u32("emulated_board.t_dr_ms", t, 0, HARD_MAX_T_DR_MS, "ms")?;
+        }
+        range_u32(
+            "emulated_board.status_interval_ms",
+            e.status_interval_ms,
+            10,
+            10_000,
+            "ms",
+        )?;
+        range_u32(
+            "emulated_board.battery_mv",
+            e.battery_mv,
+            0,
+            u32::from(u16::MAX),
+            "mV (the protocol's u16)",
+        )?;
+        for (field, v) in [
+            ("emulated_board.rx_drop_every", e.rx_drop_every),
+            ("emulated_board.rx_flip_every", e.rx_flip_every),
+            ("emulated_board.tx_garbage_every", e.tx_garbage_every),
+        ] {
+            range_u32(
+                field,
+                v,
+                0,
+                1_000_000,
+                "(0 = off, else every Nth byte or frame)",
+            )?;
         }
         Ok(())
     }

@@ -30,7 +30,7 @@ use iceoryx2::prelude::CallbackProgression;
 use serialport::{ClearBuffer, SerialPort};
 
 use exo_actuate::config::ActuatorConfig;
-use exo_actuate::emulator::{Emulator, EmulatorConfig, EmulatorHandle};
+use exo_actuate::emulator::{Emulator, EmulatorConfig, EmulatorHandle, Faults};
 use exo_actuate::link::{self, BoardWriter, LinkError, LinkShared};
 use exo_actuate::protocol::{BoardConfig, status};
 use exo_actuate::scheduler::{Action, DROP_REASON_NAMES, Scheduler, safe_reason};
@@ -69,7 +69,8 @@ struct Args {
     /// (overrides `t_dr_ms` of the file).
     #[arg(long, value_name = "MS")]
     t_dr_ms: Option<u32>,
-    /// Response time of the emulated board (default: the t_dr in use).
+    /// Response time of the emulated board (overrides `[emulated_board] t_dr_ms` of the file;
+    /// default: the t_dr in use).
     #[arg(long, value_name = "MS")]
     board_t_dr_ms: Option<u32>,
 }
@@ -258,13 +259,27 @@ fn run(args: Args) -> Result<()> {
 
     // The board: emulated on a pty, or a real serial device, opened by the same driver.
     let (emulator, path): (Option<EmulatorHandle>, String) = if args.board == "emulated" {
-        let board_t_dr = args.board_t_dr_ms.unwrap_or(cfg.t_dr_ms);
+        let eb = &cfg.emulated_board;
+        let board_t_dr = args.board_t_dr_ms.or(eb.t_dr_ms).unwrap_or(cfg.t_dr_ms);
+        let faults = Faults {
+            rx_drop_every: eb.rx_drop_every,
+            rx_flip_every: eb.rx_flip_every,
+            tx_garbage_every: eb.tx_garbage_every,
+        };
         let (handle, path) = Emulator::spawn(EmulatorConfig {
             t_dr: Duration::from_millis(u64::from(board_t_dr)),
+            status_interval: Duration::from_millis(u64::from(eb.status_interval_ms)),
+            battery_mv: u16::try_from(eb.battery_mv).unwrap_or(u16::MAX),
+            faults,
             ..EmulatorConfig::default()
         })
         .context("starting the board emulator")?;
-        tracing::info!(%path, board_t_dr_ms = board_t_dr, "emulated board on a pseudo-terminal");
+        tracing::info!(
+            %path,
+            board_t_dr_ms = board_t_dr,
+            ?faults,
+            "emulated board on a pseudo-terminal"
+        );
         (Some(handle), path)
     } else {
         (None, args.board.clone())

@@ -230,6 +230,57 @@ fn bad_configuration_is_refused_with_the_field_name() {
 }
 
 #[test]
+fn the_emulated_board_takes_its_settings_from_the_config_file() {
+    let dir = std::env::temp_dir().join(format!("exo-actuate-{}", unique_prefix()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("board.toml");
+    // STATUS at 50 Hz instead of 10 Hz, and garbage before every second frame to the host.
+    std::fs::write(
+        &path,
+        "[emulated_board]\nstatus_interval_ms = 20\ntx_garbage_every = 2\n",
+    )
+    .unwrap();
+    let prefix = unique_prefix();
+    let _files = BusFiles(prefix.clone());
+    let mut svc = Service::start(&prefix, &["--config", path.to_str().unwrap()]);
+    std::thread::sleep(Duration::from_millis(1500));
+    svc.signal(libc::SIGTERM);
+    let status = svc.wait();
+    let log = svc.stderr();
+    let _ = std::fs::remove_dir_all(&dir);
+    assert!(status.success(), "exit {status:?}; stderr:\n{log}");
+    let summary = log
+        .lines()
+        .find(|l| l.contains("board link summary"))
+        .unwrap_or_else(|| panic!("no link summary:\n{log}"));
+    let field = |name: &str| -> u64 {
+        summary
+            .split_whitespace()
+            .find_map(|w| w.strip_prefix(&format!("{name}=")))
+            .and_then(|v| v.parse().ok())
+            .unwrap_or_else(|| panic!("no {name} in {summary}"))
+    };
+    // 1.5 s at 50 Hz is ~75 STATUS frames (10 Hz would give ~15).
+    assert!(field("status_frames") >= 30, "{summary}");
+    assert!(field("dropped_bytes") > 0, "{summary}");
+    assert!(log.contains("tx_garbage_every: 2"), "{log}");
+
+    // A bad value in the table is named with its table.
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(&path, "[emulated_board]\nstatus_interval_ms = 0\n").unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_exo-actuate"))
+        .arg("--config")
+        .arg(&path)
+        .env(exo_shared::bus::PREFIX_ENV, unique_prefix())
+        .output()
+        .unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("emulated_board.status_interval_ms"), "{err}");
+}
+
+#[test]
 fn sigterm_sends_stop_and_exits_zero() {
     let prefix = unique_prefix();
     let _files = BusFiles(prefix.clone());
