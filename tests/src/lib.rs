@@ -79,8 +79,9 @@ pub fn bus_files(prefix: &str) -> Vec<PathBuf> {
     found
 }
 
-/// Bus files that outlive their nodes by design: iceoryx2 keeps one global management segment
-/// per prefix (`…global_mgmt`).
+/// Bus files that may outlive a test's pipeline: iceoryx2's node counter segment of the prefix
+/// (`…global_mgmt`), which the supervisor and `exo` remove only once no node of the prefix is
+/// left (a test's own observer keeps it).
 pub fn is_persistent(p: &Path) -> bool {
     p.to_string_lossy().ends_with("global_mgmt")
 }

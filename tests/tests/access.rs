@@ -163,13 +163,10 @@ fn nothing_of_a_running_pipeline_is_accessible_by_others() {
         read(&dir.join("exo.log"))
     );
 
-    // what outlives the run: the node counter segment, the logs and the summary
+    // What outlives the run: the logs and the summary. No bus file: `exo` removes the node
+    // counter segment once the last node of its prefix is gone.
     let left = owned_paths(&prefix);
-    assert!(
-        left.iter()
-            .any(|p| p.to_string_lossy().ends_with(".global_mgmt")),
-        "the node counter segment persists by design: {left:#?}"
-    );
+    assert!(left.is_empty(), "bus files left after the run: {left:#?}");
     let outputs = files_under(&out);
     assert!(
         outputs.iter().any(|p| p.ends_with("summary.json"))
