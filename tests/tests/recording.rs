@@ -140,6 +140,35 @@ fn recorded_run_exports_to_a_dataset_and_replays_to_the_same_frames() {
         "{err}"
     );
 
+    // verify: the live session is intact, the broken one is named with the corrupt record
+    let verify = |session: &std::path::Path| {
+        std::process::Command::new(bin("exo-record"))
+            .args(["verify", "--session"])
+            .arg(session)
+            .output()
+            .unwrap()
+    };
+    let out = verify(&live);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        text.contains("checksummed, 0 corrupt") && text.lines().last() == Some("OK"),
+        "{text}"
+    );
+    let out = verify(&broken);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains(&format!(
+            "1 corrupt record(s), the first at imu.bin byte {at}"
+        )),
+        "{err}"
+    );
+
     // cut into trials, the trainer takes it
     let ds3 = dir.join("dataset3");
     let out = std::process::Command::new(bin("exo-record"))
