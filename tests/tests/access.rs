@@ -98,7 +98,7 @@ fn nothing_of_a_running_pipeline_is_accessible_by_others() {
     // dropped last: after `exo` is killed (if still running)
     let _cleanup = Cleanup {
         prefix: prefix.clone(),
-        dir: dir.clone(),
+        dir: dir.to_path_buf(),
     };
     let out = dir.join("out");
     let mut exo = Proc::spawn(
