@@ -71,14 +71,12 @@ fn the_check_rejects_what_iceoryx2_and_a_default_umask_would_leave() {
         );
         assert_eq!(others_can_access(mode), open);
     }
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// Removes the bus files and the directory of a test even when it fails (after its processes
-/// are gone).
+/// Removes the bus files of a test even when it fails (after its processes are gone); the
+/// directory is the [`TempDir`]'s to remove.
 struct Cleanup {
     prefix: String,
-    dir: PathBuf,
 }
 
 impl Drop for Cleanup {
@@ -87,7 +85,6 @@ impl Drop for Cleanup {
             processes_on_bus(&self.prefix).is_empty().then_some(())
         });
         remove_bus_files(&self.prefix);
-        let _ = std::fs::remove_dir_all(&self.dir);
     }
 }
 
@@ -98,7 +95,6 @@ fn nothing_of_a_running_pipeline_is_accessible_by_others() {
     // dropped last: after `exo` is killed (if still running)
     let _cleanup = Cleanup {
         prefix: prefix.clone(),
-        dir: dir.to_path_buf(),
     };
     let out = dir.join("out");
     let mut exo = Proc::spawn(

@@ -270,7 +270,6 @@ fn console_shows_a_live_walk_in_a_headless_browser_and_its_estop_zeroes_the_moto
     stop(&mut console, &console_log);
     stop(&mut exo, &exo_log);
     assert_bus_clean(&prefix, Duration::from_secs(10));
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// One raw HTTP exchange with the console (it closes the connection after its answer).
@@ -428,7 +427,6 @@ fn a_console_without_a_supervisor_says_so_and_refuses_bad_requests_clearly() {
 
     stop(&mut console, &log);
     assert_bus_clean(&prefix, Duration::ZERO);
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -452,5 +450,4 @@ fn bad_console_options_are_refused_with_the_option_named() {
         assert!(!out.contains("panicked"), "{args:?}:\n{out}");
     }
     remove_bus_files(&prefix);
-    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -272,7 +272,6 @@ fn a_pi_with_every_problem_fails_each_check_with_its_reason() {
         text.contains(&format!("NOT READY: 14 of {} checks failed", expect.len())),
         "{text}"
     );
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -310,7 +309,6 @@ fn a_ready_pi_passes_every_check() {
     assert!(text.contains("RLIMIT_RTPRIO 70 (exo-supervisor.service) >= 60"));
     assert_eq!(got.iter().filter(|(_, c, _)| c == "port").count(), 3);
     assert!(text.contains(&format!("READY: all {} checks passed", got.len())));
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
