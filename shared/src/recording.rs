@@ -279,22 +279,34 @@ pub struct Session {
     pub imu: Vec<ImuSample>,
     pub plantar: Vec<PlantarSample>,
     pub frames: Vec<Frame>,
-    /// Bytes of partial records at the end of the files (a cut recording).
-    pub trailing_bytes: usize,
-    /// Records skipped for a checksum mismatch, per file, with the first one's byte offset.
-    pub corrupt: Vec<(PathBuf, usize, usize)>,
+    /// What was found in each stream file read (file name, e.g. [`IMU_FILE`]; `frames.bin`
+    /// only if the session has one).
+    pub streams: Vec<(&'static str, StreamInfo)>,
 }
 
 impl Session {
+    /// Bytes of partial records at the end of the files (a cut recording).
+    pub fn trailing_bytes(&self) -> usize {
+        self.streams.iter().map(|(_, i)| i.trailing_bytes).sum()
+    }
+
+    /// Records skipped for a wrong checksum, in all files.
+    pub fn corrupt_records(&self) -> usize {
+        self.streams.iter().map(|(_, i)| i.corrupt_records).sum()
+    }
+
     /// One line per stream file with corrupt records, for a warning (empty when none).
     pub fn corrupt_summary(&self) -> Vec<String> {
-        self.corrupt
+        self.streams
             .iter()
-            .map(|(p, n, first)| {
-                format!(
-                    "{}: {n} record(s) with a wrong checksum skipped, the first at byte {first}",
-                    p.display()
-                )
+            .filter_map(|(name, i)| {
+                i.first_corrupt_offset.map(|first| {
+                    format!(
+                        "{}: {} record(s) with a wrong checksum skipped, the first at byte {first}",
+                        self.dir.join(name).display(),
+                        i.corrupt_records
+                    )
+                })
             })
             .collect()
     }
@@ -309,31 +321,24 @@ pub fn read_session(dir: &Path) -> Result<Session, RecordingError> {
         offset: e.span().map_or(0, |s| s.start),
         detail: e.message().to_string(),
     })?;
-    let imu_path = dir.join(IMU_FILE);
-    let plantar_path = dir.join(PLANTAR_FILE);
+    let (imu, a) = read_stream::<ImuSample>(&dir.join(IMU_FILE))?;
+    let (plantar, b) = read_stream::<PlantarSample>(&dir.join(PLANTAR_FILE))?;
+    let mut streams = vec![(IMU_FILE, a), (PLANTAR_FILE, b)];
     let frames_path = dir.join(FRAMES_FILE);
-    let (imu, a) = read_stream::<ImuSample>(&imu_path)?;
-    let (plantar, b) = read_stream::<PlantarSample>(&plantar_path)?;
-    let (frames, c) = if frames_path.exists() {
-        read_stream::<Frame>(&frames_path)?
+    let frames = if frames_path.exists() {
+        let (frames, c) = read_stream::<Frame>(&frames_path)?;
+        streams.push((FRAMES_FILE, c));
+        frames
     } else {
-        (Vec::new(), StreamInfo::default())
+        Vec::new()
     };
-    let corrupt = [(imu_path, &a), (plantar_path, &b), (frames_path, &c)]
-        .into_iter()
-        .filter_map(|(p, i)| {
-            i.first_corrupt_offset
-                .map(|first| (p, i.corrupt_records, first))
-        })
-        .collect();
     Ok(Session {
         dir: dir.to_path_buf(),
         meta,
         imu,
         plantar,
         frames,
-        trailing_bytes: a.trailing_bytes + b.trailing_bytes + c.trailing_bytes,
-        corrupt,
+        streams,
     })
 }
 

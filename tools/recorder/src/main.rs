@@ -161,10 +161,10 @@ fn run(args: Args) -> anyhow::Result<()> {
         } => {
             let s = read_session(&session)
                 .with_context(|| format!("reading the session {}", session.display()))?;
-            if s.trailing_bytes > 0 {
+            if s.trailing_bytes() > 0 {
                 eprintln!(
                     "exo-record: the session was cut ({} bytes of a partial last record ignored)",
-                    s.trailing_bytes
+                    s.trailing_bytes()
                 );
             }
             for line in s.corrupt_summary() {
@@ -189,24 +189,37 @@ fn run(args: Args) -> anyhow::Result<()> {
 
 /// `exo-record verify`: one line per stream file, then the verdict.
 fn verify(session: &std::path::Path) -> anyhow::Result<()> {
-    use exo_shared::payload::{Frame, ImuSample, PlantarSample};
-    use exo_shared::recording::{
-        FRAMES_FILE, IMU_FILE, META_FILE, PLANTAR_FILE, StreamInfo, read_stream,
-    };
-    let meta_path = session.join(META_FILE);
-    let text = std::fs::read_to_string(&meta_path)
-        .with_context(|| format!("reading {}", meta_path.display()))?;
-    let meta: SessionMeta = toml::from_str(&text)
-        .map_err(|e| anyhow::anyhow!("{}: {}", meta_path.display(), e.message()))?;
+    let s = read_session(session)?;
     println!(
         "{}: prefix {:?}, sites {}",
-        meta_path.display(),
-        meta.prefix,
-        meta.sites.join(",")
+        session.join(exo_shared::recording::META_FILE).display(),
+        s.meta.prefix,
+        s.meta.sites.join(",")
     );
-    let line = |name: &str, n: usize, i: &StreamInfo, span_s: f64| {
+    let span_s = |ts: &mut dyn Iterator<Item = u64>| {
+        let (lo, hi) = ts.fold((u64::MAX, 0), |(lo, hi), t| (lo.min(t), hi.max(t)));
+        if hi >= lo {
+            (hi - lo) as f64 / 1e9
+        } else {
+            0.0
+        }
+    };
+    for (name, i) in &s.streams {
+        let (n, span) = match *name {
+            exo_shared::recording::IMU_FILE => {
+                (s.imu.len(), span_s(&mut s.imu.iter().map(|r| r.t_recv_ns)))
+            }
+            exo_shared::recording::PLANTAR_FILE => (
+                s.plantar.len(),
+                span_s(&mut s.plantar.iter().map(|r| r.t_recv_ns)),
+            ),
+            _ => (
+                s.frames.len(),
+                span_s(&mut s.frames.iter().map(|f| f.t_frame_ns)),
+            ),
+        };
         println!(
-            "{name:<12} {:<22} {n:>9} records over {span_s:>8.1} s, {}, {} corrupt, {} trailing bytes",
+            "{name:<12} {:<22} {n:>9} records over {span:>8.1} s, {}, {} corrupt, {} trailing bytes",
             i.type_name,
             if i.checksummed {
                 "checksummed"
@@ -216,65 +229,24 @@ fn verify(session: &std::path::Path) -> anyhow::Result<()> {
             i.corrupt_records,
             i.trailing_bytes
         );
-    };
-    let span = |ts: &mut dyn Iterator<Item = u64>| {
-        let (lo, hi) = ts.fold((u64::MAX, 0), |(lo, hi), t| (lo.min(t), hi.max(t)));
-        if hi >= lo {
-            (hi - lo) as f64 / 1e9
-        } else {
-            0.0
-        }
-    };
-    let (mut corrupt, mut trailing) = (0usize, 0usize);
-    let mut first_bad: Option<String> = None;
-    let mut note = |name: &str, i: &StreamInfo| {
-        corrupt += i.corrupt_records;
-        trailing += i.trailing_bytes;
-        if let (None, Some(at)) = (&first_bad, i.first_corrupt_offset) {
-            first_bad = Some(format!("{name} byte {at}"));
-        }
-    };
-    let (imu, i) = read_stream::<ImuSample>(&session.join(IMU_FILE))?;
-    line(
-        IMU_FILE,
-        imu.len(),
-        &i,
-        span(&mut imu.iter().map(|s| s.t_recv_ns)),
-    );
-    note(IMU_FILE, &i);
-    let (plantar, i) = read_stream::<PlantarSample>(&session.join(PLANTAR_FILE))?;
-    line(
-        PLANTAR_FILE,
-        plantar.len(),
-        &i,
-        span(&mut plantar.iter().map(|s| s.t_recv_ns)),
-    );
-    note(PLANTAR_FILE, &i);
-    let frames_path = session.join(FRAMES_FILE);
-    if frames_path.exists() {
-        let (frames, i) = read_stream::<Frame>(&frames_path)?;
-        line(
-            FRAMES_FILE,
-            frames.len(),
-            &i,
-            span(&mut frames.iter().map(|f| f.t_frame_ns)),
-        );
-        note(FRAMES_FILE, &i);
     }
-    if corrupt > 0 {
+    if let Some((name, at)) = s
+        .streams
+        .iter()
+        .find_map(|(name, i)| i.first_corrupt_offset.map(|at| (name, at)))
+    {
         anyhow::bail!(
-            "{}: {corrupt} corrupt record(s), the first at {} (they are skipped on export and \
-             replay; the rest is intact)",
+            "{}: {} corrupt record(s), the first at {name} byte {at} (they are skipped on export \
+             and replay; the rest is intact)",
             session.display(),
-            first_bad.unwrap_or_default()
+            s.corrupt_records()
         );
     }
-    if trailing > 0 {
-        println!(
-            "OK, cut: {trailing} bytes of a partial last record (the recording was interrupted)"
-        );
-    } else {
-        println!("OK");
+    match s.trailing_bytes() {
+        0 => println!("OK"),
+        t => {
+            println!("OK, cut: {t} bytes of a partial last record (the recording was interrupted)")
+        }
     }
     Ok(())
 }
