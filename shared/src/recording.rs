@@ -41,10 +41,12 @@ pub const CRC_LEN: usize = 4;
 /// A recording that could not be read or written.
 #[derive(Debug, thiserror::Error)]
 pub enum RecordingError {
-    #[error("{path}: {source}")]
+    // Not `source`: the reason is in the message already, and a source would print it twice
+    // in an error chain (`{:#}`).
+    #[error("{path}: {error}")]
     Io {
         path: PathBuf,
-        source: std::io::Error,
+        error: std::io::Error,
     },
     #[error("{path}: byte {offset}: {detail}")]
     Format {
@@ -52,6 +54,16 @@ pub enum RecordingError {
         offset: usize,
         detail: String,
     },
+}
+
+impl RecordingError {
+    /// For `map_err`: an I/O error on `path`.
+    pub fn io(path: &Path) -> impl FnOnce(std::io::Error) -> Self + '_ {
+        move |error| Self::Io {
+            path: path.to_path_buf(),
+            error,
+        }
+    }
 }
 
 /// Appends records of one payload type to a stream file.
@@ -68,7 +80,7 @@ impl<T: Pod + ZeroCopySend> StreamWriter<T> {
         let type_name = type_name_of::<T>();
         let io = |source| RecordingError::Io {
             path: path.to_path_buf(),
-            source,
+            error: source,
         };
         let f = std::fs::File::create(path).map_err(io)?;
         let mut w = BufWriter::with_capacity(1 << 16, f);
@@ -99,7 +111,7 @@ impl<T: Pod + ZeroCopySend> StreamWriter<T> {
             .and_then(|()| self.w.write_all(&crc.to_le_bytes()))
             .map_err(|source| RecordingError::Io {
                 path: self.path.clone(),
-                source,
+                error: source,
             })
     }
 
@@ -107,7 +119,7 @@ impl<T: Pod + ZeroCopySend> StreamWriter<T> {
     pub fn flush(&mut self) -> Result<(), RecordingError> {
         let io = |source| RecordingError::Io {
             path: self.path.clone(),
-            source,
+            error: source,
         };
         self.w.flush().map_err(io)?;
         self.w.get_ref().sync_data().map_err(io)
@@ -143,7 +155,7 @@ pub fn read_stream<T: Pod + ZeroCopySend>(
         .and_then(|mut f| f.read_to_end(&mut bytes))
         .map_err(|source| RecordingError::Io {
             path: path.to_path_buf(),
-            source,
+            error: source,
         })?;
     let ferr = |offset: usize, detail: String| RecordingError::Format {
         path: path.to_path_buf(),
@@ -163,10 +175,10 @@ pub fn read_stream<T: Pod + ZeroCopySend>(
             return Err(ferr(
                 0,
                 format!(
-                    "magic {:?}, expected {:?} (or {:?})",
-                    String::from_utf8_lossy(m),
-                    String::from_utf8_lossy(MAGIC),
-                    String::from_utf8_lossy(MAGIC_V1)
+                    "magic b\"{}\", expected b\"{}\" (or b\"{}\")",
+                    m.escape_ascii(),
+                    MAGIC.escape_ascii(),
+                    MAGIC_V1.escape_ascii()
                 ),
             ));
         }
@@ -343,10 +355,7 @@ pub fn read_session(dir: &Path) -> Result<Session, RecordingError> {
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> RecordingError + '_ {
-    move |source| RecordingError::Io {
-        path: path.to_path_buf(),
-        source,
-    }
+    RecordingError::io(path)
 }
 
 #[cfg(test)]
@@ -398,6 +407,16 @@ mod tests {
         let e = read_stream::<ImuSample>(&p).unwrap_err().to_string();
         assert!(e.contains("byte 0") && e.contains("EXOREC9"), "{e}");
         let _ = std::fs::remove_dir_all(&d);
+    }
+
+    #[test]
+    fn a_missing_file_names_its_reason_once_in_an_error_chain() {
+        // Regression: the io error was both in the message and the error's source, so
+        // `exo-record verify --session /nope` printed "No such file or directory" twice.
+        let e = read_stream::<ImuSample>(Path::new("/nonexistent/imu.bin")).unwrap_err();
+        let msg = e.to_string();
+        assert!(msg.starts_with("/nonexistent/imu.bin: "), "{msg}");
+        assert!(std::error::Error::source(&e).is_none(), "{msg}");
     }
 
     #[test]

@@ -22,10 +22,7 @@ pub struct Recorder {
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> RecordingError + '_ {
-    move |source| RecordingError::Io {
-        path: path.to_path_buf(),
-        source,
-    }
+    RecordingError::io(path)
 }
 
 impl Recorder {
