@@ -493,11 +493,34 @@ impl Pending {
     }
 }
 
+/// What the supervisor's thread waits on in [`Server::next`].
+enum Msg {
+    /// A client's request.
+    Request(Pending),
+    /// Something else wants the wait to end now ([`Waker::wake`]: a child process exited).
+    Wake,
+}
+
 /// The listening end, owned by the supervisor's thread.
 pub struct Server {
     path: PathBuf,
     token_path: PathBuf,
-    rx: mpsc::Receiver<Pending>,
+    rx: mpsc::Receiver<Msg>,
+    /// For [`Waker`]s (and so the channel never disconnects while the server lives).
+    tx: mpsc::SyncSender<Msg>,
+}
+
+/// Ends the supervisor's current (or next) wait in [`Server::next`] early, from any thread:
+/// the SIGCHLD watcher's way to have an exited child reaped at once instead of at the next
+/// poll.
+#[derive(Clone)]
+pub struct Waker(mpsc::SyncSender<Msg>);
+
+impl Waker {
+    /// Never blocks: with requests queued the wait ends anyway.
+    pub fn wake(&self) {
+        let _ = self.0.try_send(Msg::Wake);
+    }
 }
 
 impl Server {
@@ -566,18 +589,25 @@ impl Server {
         let listener = listener.map_err(|e| cleanup(bind_err(e.to_string())))?;
         std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o600))
             .map_err(|e| cleanup(bind_err(format!("setting mode 0600: {e}"))))?;
-        let (tx, rx) = mpsc::sync_channel::<Pending>(16);
+        let (tx, rx) = mpsc::sync_channel::<Msg>(16);
         let token = Arc::new(token);
+        let accept_tx = tx.clone();
         std::thread::Builder::new()
             .name("control".into())
-            .spawn(move || accept_loop(listener, tx, token))
+            .spawn(move || accept_loop(listener, accept_tx, token))
             .map_err(|e| cleanup(bind_err(format!("starting the control thread: {e}"))))?;
         tracing::info!(socket = %path.display(), token = %token_path.display(), "control socket ready");
         Ok(Self {
             path: path.to_path_buf(),
             token_path,
             rx,
+            tx,
         })
+    }
+
+    /// A handle that ends the wait in [`next`](Self::next) early.
+    pub fn waker(&self) -> Waker {
+        Waker(self.tx.clone())
     }
 
     pub fn path(&self) -> &Path {
@@ -585,8 +615,12 @@ impl Server {
     }
 
     /// The next request, waiting at most `timeout` for one (the supervisor's poll sleep).
+    /// `None` also when a [`Waker`] ended the wait.
     pub fn next(&self, timeout: Duration) -> Option<Pending> {
-        self.rx.recv_timeout(timeout).ok()
+        match self.rx.recv_timeout(timeout) {
+            Ok(Msg::Request(p)) => Some(p),
+            Ok(Msg::Wake) | Err(_) => None,
+        }
     }
 }
 
@@ -597,7 +631,7 @@ impl Drop for Server {
     }
 }
 
-fn accept_loop(listener: UnixListener, tx: mpsc::SyncSender<Pending>, token: Arc<String>) {
+fn accept_loop(listener: UnixListener, tx: mpsc::SyncSender<Msg>, token: Arc<String>) {
     for stream in listener.incoming() {
         let Ok(stream) = stream else { continue };
         let tx = tx.clone();
@@ -682,15 +716,11 @@ fn parse_line(line: &str, token: &str) -> Result<Request, Box<Response>> {
 /// Hands `request` to the supervisor and waits for its answer, giving up (and dropping the
 /// request, so that it is never executed late) when the client goes away or the supervisor
 /// does not take it up within [`ANSWER_TIMEOUT`]. `None`: nobody to answer.
-fn forward(
-    stream: &UnixStream,
-    tx: &mpsc::SyncSender<Pending>,
-    request: Request,
-) -> Option<Response> {
+fn forward(stream: &UnixStream, tx: &mpsc::SyncSender<Msg>, request: Request) -> Option<Response> {
     let name = request.name();
     let (pending, reply_rx) = Pending::new(request);
     let state = pending.state.clone();
-    if tx.send(pending).is_err() {
+    if tx.send(Msg::Request(pending)).is_err() {
         return Some(Response::error("the supervisor is stopping"));
     }
     let t0 = Instant::now();
@@ -732,7 +762,7 @@ fn forward(
     }
 }
 
-fn serve(stream: UnixStream, tx: mpsc::SyncSender<Pending>, token: &str) {
+fn serve(stream: UnixStream, tx: mpsc::SyncSender<Msg>, token: &str) {
     let _ = stream.set_read_timeout(Some(Duration::from_secs(2)));
     let _ = stream.set_write_timeout(Some(Duration::from_secs(2)));
     let mut line = String::new();
@@ -812,6 +842,33 @@ mod tests {
         assert_eq!(answer.message, "stopped");
         drop(server);
         assert!(!path.exists(), "the socket is removed with the server");
+    }
+
+    #[test]
+    fn a_waker_ends_the_wait_at_once_and_a_request_still_comes_through() {
+        let path = temp_socket("waker");
+        let server = Server::bind(&path).unwrap();
+        let waker = server.waker();
+        let t = std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(50));
+            waker.wake();
+        });
+        let t0 = Instant::now();
+        assert!(server.next(Duration::from_secs(30)).is_none());
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "the wake ended a 30 s wait (took {:?})",
+            t0.elapsed()
+        );
+        t.join().unwrap();
+        let client = Client::new(&path);
+        let t = std::thread::spawn(move || client.request(&Request::Status));
+        let pending = server
+            .next(Duration::from_secs(5))
+            .expect("a request after a wake");
+        assert_eq!(pending.request, Request::Status);
+        pending.reply(Response::ok("fine"));
+        assert!(t.join().unwrap().unwrap().ok);
     }
 
     #[test]

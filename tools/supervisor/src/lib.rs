@@ -50,6 +50,7 @@
 //! # let _ = report; Ok(()) }
 //! ```
 
+pub mod childwatch;
 pub mod control;
 pub mod error;
 pub mod nodes;

@@ -9,6 +9,7 @@ use exo_shared::payload::{ActuatorEvent, actuator_event};
 
 use super::standby::StandbyRun;
 use super::{Phase, Supervisor, SupervisorEvent, since};
+use crate::childwatch::ChildWatch;
 use crate::control::{
     Pending, PredictorReport, Request, Response, Server, ServiceReport, StatusReport, SwapReport,
 };
@@ -51,6 +52,9 @@ struct EstopWait {
 pub(crate) struct Live {
     pub(super) plane: ControlPlane,
     server: Server,
+    /// Ends the server's wait when a child exits (`None`: its thread could not start; the poll
+    /// still reaps).
+    _child_watch: Option<ChildWatch>,
     /// The e-stop latch on disk.
     latch: LatchFile,
     /// Why the e-stop is latched (for the status).
@@ -97,6 +101,13 @@ impl Live {
             Server::bind(&pipeline.control_socket).map_err(|e| SupervisorError::Control {
                 detail: e.to_string(),
             })?;
+        let child_watch = ChildWatch::start(server.waker())
+            .map_err(|e| {
+                tracing::warn!(
+                    "cannot watch SIGCHLD ({e}): exited services are noticed at the next poll"
+                )
+            })
+            .ok();
         let (latch, restored) = LatchFile::open(&pipeline.state_dir, &pipeline.bus_prefix)
             .map_err(|e| SupervisorError::Control {
                 detail: e.to_string(),
@@ -116,6 +127,7 @@ impl Live {
         Ok(Self {
             plane,
             server,
+            _child_watch: child_watch,
             latch,
             estop_reason: restored.reason,
             deferred: VecDeque::new(),
