@@ -31,6 +31,9 @@ struct Args {
     duration: Option<f64>,
 }
 
+/// The first sample of a paced source is due this long after its ports are open.
+const FIRST_SAMPLE_LEAD_NS: u64 = 1_000_000;
+
 fn main() -> ExitCode {
     runner::main(|| run(Args::parse()))
 }
@@ -47,8 +50,9 @@ fn run(args: Args) -> anyhow::Result<()> {
     let svc = Service::start("acquire")?;
     // Open the source before joining the bus, so a bad dataset or a missing device fails
     // before anything starts.
-    let start = clock::now_ns() + 50_000_000;
-    let opened = source::open(&args.source, start)?;
+    let t_open = clock::now_ns();
+    let opened = source::open(&args.source)?;
+    let t_opened = clock::now_ns();
     let bus = svc.join().context("joining the bus")?;
     let imu = bus.publisher(&topics::IMU)?;
     let plantar = bus.publisher(&topics::PLANTAR)?;
@@ -56,7 +60,7 @@ fn run(args: Args) -> anyhow::Result<()> {
     match opened {
         Opened::Paced {
             name,
-            samples,
+            start,
             assists,
         } => {
             if let Some(inbox) = assists {
@@ -64,9 +68,17 @@ fn run(args: Args) -> anyhow::Result<()> {
                     .connect(&bus)
                     .context("subscribing to the assist commands")?;
             }
-            tracing::info!(prefix = bus.prefix(), "acquiring: {name}");
-            let until = args.duration.map(|d| start + (d * 1e9) as u64);
             let mut probe = publish::Probe::new(bus.subscriber(&topics::PROBE)?);
+            // The time base once every port is open: a restart costs what it takes, no more.
+            let t0 = clock::now_ns() + FIRST_SAMPLE_LEAD_NS;
+            let samples = start(t0);
+            tracing::info!(
+                prefix = bus.prefix(),
+                open_ms = (t_opened - t_open) as f64 / 1e6,
+                join_ms = (t0 - FIRST_SAMPLE_LEAD_NS - t_opened) as f64 / 1e6,
+                "acquiring: {name}"
+            );
+            let until = args.duration.map(|d| t0 + (d * 1e9) as u64);
             let n = publish::run_with_probe(
                 samples,
                 &imu,

@@ -244,13 +244,19 @@ impl AssistInbox {
     }
 }
 
+/// Puts a paced source on its time base: called with the host time of its first sample once
+/// the bus is joined, so that opening the source and joining the bus are not dead time before
+/// the first sample (they were, by a fixed 50 ms lead, on every restart).
+pub type StartAt = Box<dyn FnOnce(u64) -> Box<dyn Iterator<Item = Raw>>>;
+
 /// An opened source.
 pub enum Opened {
     /// Samples in receipt order, to be published at their receipt time.
     Paced {
         /// What is being acquired, for the log.
         name: String,
-        samples: Box<dyn Iterator<Item = Raw>>,
+        /// The samples, from the time base given ([`StartAt`]).
+        start: StartAt,
         /// The simulated wearer's inbox of assist commands (closed loop): `main` connects it
         /// to `exo/commands` with [`AssistInbox::connect`] once the bus is joined. `None` for
         /// the sources that do not listen (everything but the simulated subject).
@@ -260,9 +266,12 @@ pub enum Opened {
     Live(LiveSource),
 }
 
-/// Opens the source `cfg` names. Paced sources start at `start_ns` (the simulated subject,
-/// a dataset, a recording) or at the next grid line ([`hw::replay_start_ns`]).
-pub fn open(cfg: &SourceConfig, start_ns: u64) -> Result<Opened, SourceError> {
+/// Opens the source `cfg` names: the expensive part (generating the simulated subject, reading a
+/// dataset, checking a recording) happens here, and errors come from here. Paced sources then
+/// start at the time given to their [`StartAt`] (the simulated subject, a dataset, a recording)
+/// or at the next grid line after opening ([`hw::replay_start_ns`]: the BLE and loadsol
+/// replays).
+pub fn open(cfg: &SourceConfig) -> Result<Opened, SourceError> {
     if matches!(
         cfg.source,
         Source::Tsnd151 | Source::Tsnd151Emulated | Source::Ble
@@ -270,9 +279,8 @@ pub fn open(cfg: &SourceConfig, start_ns: u64) -> Result<Opened, SourceError> {
         return LiveSource::start(cfg).map(Opened::Live);
     }
     let args = cfg;
-    let start = start_ns;
     let assists = AssistInbox::default();
-    let (name, samples): (String, Box<dyn Iterator<Item = Raw>>) = match args.source {
+    let (name, start): (String, StartAt) = match args.source {
         Source::Sim => {
             let subject = sim::SubjectParams::generate(args.seed, args.subject_index);
             let plans = sim::paper_protocol(args.seed, &subject);
@@ -280,14 +288,17 @@ pub fn open(cfg: &SourceConfig, start_ns: u64) -> Result<Opened, SourceError> {
                 "simulated subject {} ({:.1} kg)",
                 subject.id, subject.body_mass_kg
             );
-            let stream = sim::RawStream::new(&subject, plans, args.seed, start, true);
+            let seed = args.seed;
             // Closed loop: the simulated wearer feels the assist commands; the inbox is
             // connected to `exo/commands` once the bus is joined (see `Opened::Paced::assists`).
             let inbox = assists.clone();
-            let closed = sim::ClosedLoop::new(stream, move || {
-                inbox.borrow().as_ref()?.try_receive().ok().flatten()
+            let start: StartAt = Box::new(move |t0| {
+                let stream = sim::RawStream::new(&subject, plans, seed, t0, true);
+                Box::new(sim::ClosedLoop::new(stream, move || {
+                    inbox.borrow().as_ref()?.try_receive().ok().flatten()
+                }))
             });
-            (name, Box::new(closed))
+            (name, start)
         }
         Source::Replay => {
             let path = args.dataset.as_ref().ok_or_else(|| {
@@ -303,10 +314,10 @@ pub fn open(cfg: &SourceConfig, start_ns: u64) -> Result<Opened, SourceError> {
                     source: Box::new(source),
                 })?;
             let n = trials.len();
-            let r = replay::Replay::new(trials, start, args.cycle);
+            let cycle = args.cycle;
             (
                 format!("replay of {n} trial(s) from {}", path.display()),
-                Box::new(r),
+                Box::new(move |t0| Box::new(replay::Replay::new(trials, t0, cycle))),
             )
         }
         Source::Recording => {
@@ -331,21 +342,23 @@ pub fn open(cfg: &SourceConfig, start_ns: u64) -> Result<Opened, SourceError> {
                         .ok()
                 })
                 .peekable();
-            // shift_for_replay moves every sample by the shift its first one needs: apply it
-            // to each sample paired with the first.
-            let first = raw.peek().copied();
-            let shifted = raw.map(move |r| match first {
-                Some(f) => {
-                    let mut pair = [f, r];
-                    exo_shared::raw::shift_for_replay(&mut pair, start);
-                    pair[1]
-                }
-                None => r,
-            });
             let n: u64 = scan.streams.iter().take(2).map(|s| s.records).sum();
+            let start: StartAt = Box::new(move |t0| {
+                // shift_for_replay moves every sample by the shift its first one needs: apply
+                // it to each sample paired with the first.
+                let first = raw.peek().copied();
+                Box::new(raw.map(move |r| match first {
+                    Some(f) => {
+                        let mut pair = [f, r];
+                        exo_shared::raw::shift_for_replay(&mut pair, t0);
+                        pair[1]
+                    }
+                    None => r,
+                }))
+            });
             (
                 format!("replay of the recording {} ({n} samples)", dir.display()),
-                Box::new(shifted),
+                start,
             )
         }
         Source::BleReplay => {
@@ -384,7 +397,7 @@ pub fn open(cfg: &SourceConfig, start_ns: u64) -> Result<Opened, SourceError> {
                     path.display(),
                     profile.name
                 ),
-                Box::new(hw::Cycle::new(raw, args.cycle)),
+                grid_start(hw::Cycle::new(raw, args.cycle)),
             )
         }
         Source::Loadsol => {
@@ -429,7 +442,7 @@ pub fn open(cfg: &SourceConfig, start_ns: u64) -> Result<Opened, SourceError> {
                         .map(|r| format!(" ({r})"))
                         .unwrap_or_default()
                 ),
-                Box::new(hw::Cycle::new(raw, args.cycle)),
+                grid_start(hw::Cycle::new(raw, args.cycle)),
             )
         }
         Source::Tsnd151 | Source::Tsnd151Emulated | Source::Ble => {
@@ -438,9 +451,15 @@ pub fn open(cfg: &SourceConfig, start_ns: u64) -> Result<Opened, SourceError> {
     };
     Ok(Opened::Paced {
         name,
-        samples,
+        start,
         assists: matches!(args.source, Source::Sim).then_some(assists),
     })
+}
+
+/// A replay already on the frame grid ([`hw::replay_start_ns`]): the time base given is not
+/// used.
+fn grid_start(samples: impl Iterator<Item = Raw> + 'static) -> StartAt {
+    Box::new(move |_| Box::new(samples))
 }
 
 fn ble_profile(args: &SourceConfig) -> Result<ble::Profile, SourceError> {
