@@ -27,12 +27,12 @@
 //!
 //! | kind | made by | `cmd_seq` | `status` | board times |
 //! |---|---|---|---|---|
-//! | SENT | control thread, after the write | command | the command's `flags` (LATE, PROBE…) | — |
+//! | SENT | control thread, at the write (stamped just before it) | command | the command's `flags` (LATE, PROBE…) | — |
 //! | ACKED | reader thread | command (0 for STOP) | 0 | board receive time, mapped |
 //! | NACK | reader thread | command or 0 | board status code ([`protocol::status`]) | board receive time, mapped |
 //! | STARTED | reader thread | command | board response (frame arrival → motor on), µs | motor on, mapped |
 //! | DONE | reader thread | command | 0 | motor off, mapped |
-//! | STOPPED | control thread, after the write (every copy) | 0 | [`stop_cause`](exo_shared::payload::stop_cause) | — |
+//! | STOPPED | control thread, at the write (stamped just before it; every copy) | 0 | [`stop_cause`](exo_shared::payload::stop_cause) | — |
 //! | STOP_ACKED | reader thread, on the board's ACK of a STOP | 0 | the STOP's `stop_cause` | board receive time, mapped |
 //! | BOARD_RESET | control thread, on a STATUS showing the board unconfigured again | 0 | the STATUS fault bits | — |
 //! | BOARD_FAULT | control thread, on a STATUS with a latched fault | 0 | the STATUS fault bits | — |

@@ -296,7 +296,12 @@ impl<W: Write> BoardWriter<W> {
         slot.cmd_seq.store(cmd_seq, Ordering::Relaxed);
         slot.frame_index.store(frame_index, Ordering::Relaxed);
         slot.side.store(side, Ordering::Relaxed);
-        slot.t_written_ns.store(0, Ordering::Relaxed);
+        // Stamped (and stored) before the write, not after it returns: the board may answer,
+        // and the reader thread read and time its answer, before write_all + flush return (a
+        // pty's flush waits for the other end; a loaded machine deschedules us in between), and
+        // an ACK must never seem to arrive before its frame was written.
+        let t_written_ns = clock::now_ns();
+        slot.t_written_ns.store(t_written_ns, Ordering::Relaxed);
         slot.ack.store(NO_ACK, Ordering::Relaxed);
         slot.ack_rx_no.store(0, Ordering::Relaxed);
         slot.ty.store(u32::from(msg.msg_type()), Ordering::Release);
@@ -304,8 +309,8 @@ impl<W: Write> BoardWriter<W> {
             .port
             .write_all(frame.as_bytes())
             .and_then(|()| self.port.flush());
-        let t_written_ns = clock::now_ns();
         if let Err(source) = res {
+            slot.t_written_ns.store(0, Ordering::Release);
             self.stats.errors += 1;
             return Err(LinkError::Write {
                 ty: msg_type::name(msg.msg_type()),
@@ -313,7 +318,6 @@ impl<W: Write> BoardWriter<W> {
                 source,
             });
         }
-        slot.t_written_ns.store(t_written_ns, Ordering::Release);
         self.stats.frames += 1;
         self.stats.bytes += frame.len() as u64;
         Ok(Written { seq, t_written_ns })
@@ -795,6 +799,43 @@ mod tests {
         fn flush(&mut self) -> io::Result<()> {
             Ok(())
         }
+    }
+
+    /// A port that notes the clock while the bytes are being written (the moment the board
+    /// could answer).
+    struct ClockedPort(std::rc::Rc<std::cell::Cell<u64>>);
+
+    impl Write for ClockedPort {
+        fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+            std::thread::sleep(std::time::Duration::from_millis(2));
+            self.0.set(clock::now_ns());
+            Ok(buf.len())
+        }
+        fn flush(&mut self) -> std::io::Result<()> {
+            std::thread::sleep(std::time::Duration::from_millis(2));
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn estop_stop_acked_before_it_was_written_because_the_write_was_stamped_after_it_returned() {
+        // The actuator's service test saw STOP_ACKED stamped before its STOPPED under load: the
+        // frame's time was taken after write + flush returned, later than the board's answer.
+        let during = std::rc::Rc::new(std::cell::Cell::new(0));
+        let shared = Arc::new(LinkShared::new());
+        let mut w = BoardWriter::new(ClockedPort(during.clone()), shared.clone());
+        let written = w.stop(stop_cause::ESTOP).unwrap();
+        assert!(
+            written.t_written_ns <= during.get(),
+            "stamped {} ns after the bytes went out",
+            written.t_written_ns - during.get()
+        );
+        let slot = shared.slot(written.seq);
+        assert_eq!(
+            slot.t_written_ns.load(Ordering::Acquire),
+            written.t_written_ns,
+            "the reader thread sees the time as soon as the board can answer"
+        );
     }
 
     #[test]

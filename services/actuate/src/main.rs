@@ -310,6 +310,7 @@ fn run(args: Args) -> Result<()> {
     })
     .context("starting the board reader")?;
 
+    let t_bus = clock::now_ns();
     let mut ctl = Controller::new(&cfg, BoardWriter::new(port, shared.clone()), start_ns)?;
     let mut last_status = 0u64;
     // Zero torque first, then the limits; the board must confirm CONFIG before we are ready.
@@ -330,6 +331,7 @@ fn run(args: Args) -> Result<()> {
         }
         std::thread::sleep(Duration::from_millis(1));
     }
+    let t_configured = clock::now_ns();
     // A few quick round trips so that board times map onto the host clock from the start.
     for _ in 0..3 {
         ctl.time_round_trip().context("sending TIME to the board")?;
@@ -344,6 +346,15 @@ fn run(args: Args) -> Result<()> {
         .attach_notification(control.listener())
         .map_err(|e| anyhow!("attaching the control listener to the WaitSet: {e:?}"))?;
     ready::notify_ready();
+    let ms = |a: u64, b: u64| b.saturating_sub(a) as f64 / 1e6;
+    let t_ready = clock::now_ns();
+    tracing::info!(
+        board_and_bus_ms = ms(start_ns, t_bus),
+        config_acked_ms = ms(t_bus, t_configured),
+        clock_sync_ms = ms(t_configured, t_ready),
+        "ready {:.1} ms after the start",
+        ms(start_ns, t_ready)
+    );
     tracing::info!(
         t_dr_ms = cfg.t_dr_ms,
         adapt_t_dr = cfg.adapt_t_dr,
