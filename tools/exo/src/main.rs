@@ -378,8 +378,9 @@ fn summary(
     let _ = writeln!(w, "frames          {}", c.frames);
     let _ = writeln!(
         w,
-        "predictions     {} acted-on (horizon s = {} frames, model {:016x}), {} shadow",
-        c.predictions, live.horizon, live.model_id, c.shadow_predictions
+        "predictions     {} acted-on (horizon s = {} frames, model {:016x}), {} of the hot \
+         standby, {} shadow (swap candidates)",
+        c.predictions, live.horizon, live.model_id, c.standby_predictions, c.shadow_predictions
     );
     let _ = writeln!(
         w,

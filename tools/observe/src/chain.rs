@@ -113,7 +113,11 @@ pub struct Counts {
     pub plantar: u64,
     pub frames: u64,
     pub predictions: u64,
+    /// Predictions of a swap candidate in shadow (`role::SHADOW`).
     pub shadow_predictions: u64,
+    /// Predictions of the hot standby (`role::STANDBY`): the actuator takes one only for a
+    /// frame the active predictor missed, which the `ACTED` events show, not this count.
+    pub standby_predictions: u64,
     pub commands: u64,
     pub late_commands: u64,
     pub motor_starts: u64,
@@ -166,7 +170,11 @@ impl Chain {
 
     pub fn prediction(&mut self, p: &Prediction) {
         if p.role != role::ACTIVE {
-            self.counts.shadow_predictions += 1;
+            if p.role == role::STANDBY {
+                self.counts.standby_predictions += 1;
+            } else {
+                self.counts.shadow_predictions += 1;
+            }
             return;
         }
         let slot = &mut self.preds[p.frame_index as usize % RING];
@@ -314,5 +322,20 @@ mod tests {
         assert_eq!(c.summary(Hop::Total).p50_ns, 92 * MS);
         // 92 ms + 10 ms margin -> 11 frames
         assert_eq!(c.recommended_horizon(10 * MS), Some(11));
+    }
+
+    #[test]
+    fn the_main_job_counted_the_hot_standbys_predictions_as_shadow() {
+        let mut c = Chain::new();
+        let mut p = Prediction::zeroed();
+        p.frame_index = 1;
+        p.role = role::STANDBY;
+        c.prediction(&p);
+        p.role = role::SHADOW;
+        c.prediction(&p);
+        c.prediction(&p);
+        assert_eq!(c.counts.standby_predictions, 1);
+        assert_eq!(c.counts.shadow_predictions, 2);
+        assert_eq!(c.counts.predictions, 0, "neither is an active prediction");
     }
 }
