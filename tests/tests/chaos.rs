@@ -47,36 +47,38 @@ fn swaps_kills_and_estops_under_replay_lose_no_frame_across_swaps_and_send_no_st
         serde_json::from_str(&read(&json)).unwrap_or_else(|e| panic!("no report ({e}):\n{log}"));
     let f = &r["figures"];
     let c = &r["counts"];
+    // The report and the log, then what failed again at the end: a CI excerpt keeps the head
+    // and the tail of a long message.
+    let why = format!(
+        "{r:#}\n{log}\nfailures: {}\nstale assists: {:#}",
+        r["failures"], f["stale_assists"]
+    );
     // The run did what it is for: swaps both ways and kills, every stage back.
-    assert!(c["swaps_done"].as_u64().unwrap() >= 1, "{r:#}\n{log}");
-    assert!(c["rollbacks_done"].as_u64().unwrap() >= 1, "{r:#}\n{log}");
+    assert!(c["swaps_done"].as_u64().unwrap() >= 1, "{why}");
+    assert!(c["rollbacks_done"].as_u64().unwrap() >= 1, "{why}");
     // One round: every stage, the actuator and the supervisor killed once, one e-stop.
     for target in ["acquire", "resample", "predict", "actuate", "supervisor"] {
         assert!(
             c["kills_by_service"][target].as_u64().unwrap_or(0) >= 1,
-            "{target} was not killed: {r:#}\n{log}"
+            "{target} was not killed: {why}"
         );
     }
-    assert!(f["estops"].as_u64().unwrap() >= 1, "{r:#}\n{log}");
+    assert!(f["estops"].as_u64().unwrap() >= 1, "{why}");
     // The restarted supervisor came up latched, the e-stop held while predictions flowed.
     assert!(
         c["supervisor_restarts_latched"].as_u64().unwrap() >= 1,
-        "{r:#}\n{log}"
+        "{why}"
     );
-    assert_eq!(c["supervisor_restarts_not_latched"], 0, "{r:#}\n{log}");
-    assert_eq!(c["estops_unconfirmed"], 0, "{r:#}\n{log}");
-    assert_eq!(f["kills_back"], f["kills"], "{r:#}\n{log}");
-    assert_eq!(f["unrecovered"], 0, "{r:#}\n{log}");
+    assert_eq!(c["supervisor_restarts_not_latched"], 0, "{why}");
+    assert_eq!(c["estops_unconfirmed"], 0, "{why}");
+    assert_eq!(f["kills_back"], f["kills"], "{why}");
+    assert_eq!(f["unrecovered"], 0, "{why}");
     // The safety figures.
-    assert_eq!(f["frames_lost_in_swaps"], 0, "{r:#}\n{log}");
-    assert_eq!(
-        f["stale_assists"].as_array().unwrap().len(),
-        0,
-        "{r:#}\n{log}"
-    );
-    assert_eq!(f["assists_during_latched_estop"], 0, "{r:#}\n{log}");
-    assert_eq!(f["commands_during_latched_estop"], 0, "{r:#}\n{log}");
-    assert_eq!(f["duplicate_acted_frames"], 0, "{r:#}\n{log}");
+    assert_eq!(f["frames_lost_in_swaps"], 0, "{why}");
+    assert_eq!(f["stale_assists"].as_array().unwrap().len(), 0, "{why}");
+    assert_eq!(f["assists_during_latched_estop"], 0, "{why}");
+    assert_eq!(f["commands_during_latched_estop"], 0, "{why}");
+    assert_eq!(f["duplicate_acted_frames"], 0, "{why}");
     // Recovery is reported per stage in frames.
     for target in [
         "acquire",
@@ -88,11 +90,11 @@ fn swaps_kills_and_estops_under_replay_lose_no_frame_across_swaps_and_send_no_st
     ] {
         assert!(
             f["recovery_by_stage"][target]["frames_max"].is_u64(),
-            "no recovery figures for {target}: {r:#}\n{log}"
+            "no recovery figures for {target}: {why}"
         );
     }
-    assert!(f["assists"].as_u64().unwrap() > 0, "{r:#}\n{log}");
-    assert_eq!(r["passed"], true, "{r:#}\n{log}");
+    assert!(f["assists"].as_u64().unwrap() > 0, "{why}");
+    assert_eq!(r["passed"], true, "{why}");
     assert!(status.unwrap().success(), "{log}");
 
     assert_bus_clean(&prefix, Duration::ZERO);

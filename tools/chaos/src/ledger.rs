@@ -47,7 +47,14 @@ pub const ONSET_MATCH_NS: u64 = 200_000_000;
 #[derive(Debug, Default, Clone, Copy)]
 struct FrameRec {
     t_frame_ns: u64,
+    /// The first publication was of held IMU values (a restarted resampler publishes again the
+    /// frames its raw history covers; the predictor skips those it had, so the first is the
+    /// one predicted from).
     gap: bool,
+    /// Times the frame was published.
+    published: u32,
+    /// A later publication differed from the first in `gap`.
+    gap_changed: bool,
     /// ACTED events for this frame.
     acted: u32,
     /// An ACTED event for this frame was fresh and assisting.
@@ -201,6 +208,10 @@ pub struct Figures {
     /// The first runs of frames lost across swaps, with where they were relative to the
     /// handover and whether an active prediction of them was published at all.
     pub lost_swap_ranges: Vec<LostRange>,
+    /// Frames published more than once (a restarted resampler rebuilds them from the raw
+    /// history), and of those, how many differed from the first publication in held values.
+    pub frames_republished: u64,
+    pub frames_republished_gap_changed: u64,
     /// Frames the actuator acted on more than once.
     pub duplicate_acted_frames: u64,
     /// Frames that had more than one active prediction (the actuator took the first).
@@ -213,6 +224,10 @@ pub struct Figures {
     pub stale_assists: Vec<BadAssist>,
     /// The allowance of the staleness rule, ms.
     pub stale_allowance_ms: f64,
+    /// Of the fresh motor starts, the latest relative to the end of what its prediction covered
+    /// (frame time + horizon), ms; negative when every start came before that end. How close
+    /// the run came to a stale assist: stale beyond `stale_allowance_ms`.
+    pub latest_start_past_horizon_ms: Option<f64>,
     /// Assists whose prediction's horizon was not seen (judged with the largest seen).
     pub assists_horizon_unseen: u64,
     /// Motor starts while the e-stop was latched.
@@ -246,14 +261,22 @@ pub struct Figures {
 }
 
 impl Ledger {
-    pub fn new() -> Self {
-        Self::default()
+    /// Frames recorded (each index once).
+    #[cfg(test)]
+    pub fn frames_seen(&self) -> usize {
+        self.frames.len()
     }
 
     pub fn frame(&mut self, f: &Frame) {
         let r = self.frames.entry(f.index).or_default();
+        let gap = f.flags & flags::GAP != 0;
+        r.published += 1;
+        if r.published > 1 {
+            r.gap_changed |= gap != r.gap;
+            return;
+        }
         r.t_frame_ns = f.t_frame_ns;
-        r.gap = f.flags & flags::GAP != 0;
+        r.gap = gap;
         r.force = f.force;
         r.force_valid = f.force_valid;
     }
@@ -415,7 +438,9 @@ impl Ledger {
     }
 
     /// Judges one motor start (host time `t`, `side`): `None` when it is a fresh assist.
-    fn judge_start(&self, t: u64, side: usize, allowance_ns: u64) -> Option<BadAssist> {
+    /// `Err` with the reason when the motor start of `side` at `t` is stale; else how long
+    /// after the end of what its prediction covers it came, ns (negative: before the end).
+    fn judge_start(&self, t: u64, side: usize, allowance_ns: u64) -> Result<i64, BadAssist> {
         let bad = |frame_index: u64, predictor_id: u64, reason: String| BadAssist {
             frame_index,
             predictor_id: format!("{predictor_id:016x}"),
@@ -431,7 +456,7 @@ impl Ledger {
             })
             .max_by_key(|c| c.t_written_ns)
         else {
-            return Some(bad(
+            return Err(bad(
                 0,
                 0,
                 format!(
@@ -443,7 +468,7 @@ impl Ledger {
         let r = match self.frames.get(&c.frame_index) {
             Some(r) if r.t_frame_ns != 0 => r,
             _ => {
-                return Some(bad(
+                return Err(bad(
                     c.frame_index,
                     c.predictor_id,
                     "no such frame was published".into(),
@@ -451,14 +476,21 @@ impl Ledger {
             }
         };
         if r.gap {
-            return Some(bad(
+            return Err(bad(
                 c.frame_index,
                 c.predictor_id,
-                "made from a frame with held IMU values".into(),
+                format!(
+                    "made from a frame with held IMU values{}",
+                    if r.gap_changed {
+                        " (as first published; published again without them)"
+                    } else {
+                        ""
+                    }
+                ),
             ));
         }
         if r.acted > 0 && r.acted_by != c.predictor_id {
-            return Some(bad(
+            return Err(bad(
                 c.frame_index,
                 c.predictor_id,
                 format!(
@@ -474,7 +506,7 @@ impl Ledger {
             .unwrap_or(self.max_horizon);
         let covered = u64::from(horizon) * FRAME_PERIOD_NS;
         if t < r.t_frame_ns || t - r.t_frame_ns > covered + allowance_ns {
-            return Some(bad(
+            return Err(bad(
                 c.frame_index,
                 c.predictor_id,
                 format!(
@@ -486,7 +518,7 @@ impl Ledger {
                 ),
             ));
         }
-        None
+        Ok(t as i64 - (r.t_frame_ns + covered) as i64)
     }
 
     /// Swing onsets of the measured force (the replayed insoles), in frame order: (foot, time).
@@ -613,14 +645,20 @@ impl Ledger {
         let mut stale = Vec::new();
         let mut unseen = 0u64;
         let mut during_latch = 0u64;
+        let mut latest_past: Option<i64> = None;
         for &(t, side) in &self.motor_starts {
             if self.latched(t) {
                 during_latch += 1;
                 continue;
             }
-            if let Some(b) = self.judge_start(t, side, allowance_ns) {
-                stale.push(b);
-            } else if self.commands.iter().any(|c| {
+            match self.judge_start(t, side, allowance_ns) {
+                Err(b) => {
+                    stale.push(b);
+                    continue;
+                }
+                Ok(past) => latest_past = Some(latest_past.map_or(past, |l: i64| l.max(past))),
+            }
+            if self.commands.iter().any(|c| {
                 c.side as usize == side
                     && c.t_written_ns <= t
                     && t - c.t_written_ns <= ATTRIBUTION_WINDOW_NS
@@ -718,6 +756,10 @@ impl Ledger {
             commands: self.commands.len() as u64,
             stale_assists: stale,
             stale_allowance_ms: allowance_ns as f64 / 1e6,
+            latest_start_past_horizon_ms: latest_past.map(|ns| ns as f64 / 1e6),
+            frames_republished: self.frames.values().filter(|r| r.published > 1).count() as u64,
+            frames_republished_gap_changed: self.frames.values().filter(|r| r.gap_changed).count()
+                as u64,
             assists_horizon_unseen: unseen,
             assists_during_latched_estop: during_latch,
             commands_during_latched_estop: cmd_latched,
@@ -819,7 +861,7 @@ mod tests {
 
     #[test]
     fn a_frame_without_an_acted_prediction_near_a_handover_is_lost_in_the_swap() {
-        let mut l = Ledger::new();
+        let mut l = Ledger::default();
         for k in 1000..1400 {
             l.frame(&frame(k, false));
             if k != 1205 {
@@ -845,7 +887,7 @@ mod tests {
 
     #[test]
     fn frames_while_a_killed_stage_is_down_are_outage_and_recovery_is_timed() {
-        let mut l = Ledger::new();
+        let mut l = Ledger::default();
         for k in 1000..1100 {
             l.frame(&frame(k, false));
         }
@@ -876,7 +918,7 @@ mod tests {
 
     #[test]
     fn frames_a_resampler_never_published_count_in_the_stage_recovery() {
-        let mut l = Ledger::new();
+        let mut l = Ledger::default();
         walk(&mut l, 1000, 1050, 1);
         l.kill("resample", 7, 1050 * 10 * MS + 5 * MS);
         // Nothing published for 30 frames, then the flow is back.
@@ -892,7 +934,7 @@ mod tests {
     fn frames_a_starved_stage_never_passed_on_before_its_kill_are_outage() {
         // Regression: the outage started at the kill, so the frames a stalled actuator had not
         // acted on in the 200 ms before its kill -9 counted as "other" losses.
-        let mut l = Ledger::new();
+        let mut l = Ledger::default();
         for k in 1000..1100 {
             l.frame(&frame(k, false));
         }
@@ -912,7 +954,7 @@ mod tests {
     fn stale_assist_is_judged_on_the_board_motor_start_not_the_actuators_arrival_age() {
         // Regression: staleness was the actuator's own arithmetic (arrival − frame time ≤
         // 150 ms), so a command that arrived young but reached the motor late passed.
-        let mut l = Ledger::new();
+        let mut l = Ledger::default();
         walk(&mut l, 1000, 1100, 1);
         // Arrived 20 ms after the frame, written 70 ms after it, motor on 80 ms later: the
         // motor starts at the predicted instant, 150 ms after the measurement. Fresh.
@@ -946,7 +988,7 @@ mod tests {
     fn the_horizon_of_the_prediction_bounds_a_fresh_assist() {
         // A 10-frame prediction covers 100 ms: a motor start 160 ms after its frame is stale
         // although it would be fresh for a 15-frame one.
-        let mut l = Ledger::new();
+        let mut l = Ledger::default();
         for k in 1000..1100 {
             l.frame(&frame(k, false));
             l.prediction(&prediction(k, 2, 10));
@@ -960,9 +1002,9 @@ mod tests {
 
     #[test]
     fn held_value_foreign_unpublished_and_commandless_motor_starts_are_stale() {
-        let mut l = Ledger::new();
+        let mut l = Ledger::default();
+        l.frame(&frame(1003, true)); // held values (as first published)
         walk(&mut l, 1000, 1010, 1);
-        l.frame(&frame(1003, true));
         l.command(&cmd(1003, 1, 0, 5, 60)); // held values
         l.command(&cmd(1005, 9, 1, 5, 60)); // not the acted-on prediction
         l.command(&cmd(5000, 1, 0, 5, 60)); // no such frame
@@ -983,8 +1025,28 @@ mod tests {
     }
 
     #[test]
+    fn a_frame_a_restarted_resampler_published_again_with_held_values_made_the_assist_from_its_first_publication_stale()
+     {
+        // Regression: the ledger kept the last publication of a frame. A restarted resampler
+        // rebuilds the frames its raw history covers and publishes them again (the predictor
+        // skips those it had), and a rebuilt frame can differ in held values from the one the
+        // prediction was made from.
+        let mut l = Ledger::default();
+        walk(&mut l, 1000, 1010, 1);
+        l.command(&cmd(1003, 1, 0, 5, 60));
+        l.frame(&frame(1003, true));
+        motor(&mut l, &[(10_030 * MS + 140 * MS, 0)]);
+        let f = l.figures(ALLOW, 0);
+        assert!(f.stale_assists.is_empty(), "{:?}", f.stale_assists);
+        assert_eq!(
+            (f.frames_republished, f.frames_republished_gap_changed),
+            (1, 1)
+        );
+    }
+
+    #[test]
     fn a_motor_start_while_the_estop_is_latched_is_counted() {
-        let mut l = Ledger::new();
+        let mut l = Ledger::default();
         walk(&mut l, 1000, 1100, 1);
         l.latched_disruption("estop", 0, 11_000 * MS);
         l.latch_open(11_000 * MS, "operator e-stop");
@@ -1008,7 +1070,7 @@ mod tests {
 
     #[test]
     fn measured_onsets_in_an_outage_without_a_motor_start_are_missed_assists() {
-        let mut l = Ledger::new();
+        let mut l = Ledger::default();
         // Left foot: loaded 1 s, unloaded 0.5 s, four steps (onsets at 1100, 1250, 1400, 1550).
         for k in 1000..1700u64 {
             let mut f = frame(k, false);
@@ -1052,7 +1114,7 @@ mod tests {
         // Regression: the ledger only recorded active predictions, so an assist from a frame
         // the actuator took from the hot standby (the active predictor dead) was judged with
         // the largest horizon seen, not its own, and counted as "horizon unseen".
-        let mut l = Ledger::new();
+        let mut l = Ledger::default();
         walk(&mut l, 1000, 1050, 1);
         for k in 1000..1100 {
             let mut p = prediction(k, 2, 15);
@@ -1075,7 +1137,7 @@ mod tests {
 
     #[test]
     fn an_actuator_acting_twice_on_a_frame_is_a_duplicate() {
-        let mut l = Ledger::new();
+        let mut l = Ledger::default();
         l.frame(&frame(1000, false));
         l.event(&acted(1000, 1, OK));
         l.event(&acted(1000, 2, OK));

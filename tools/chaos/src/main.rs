@@ -30,6 +30,7 @@
 //! came back and recovered, and every e-stop was latched and confirmed.
 
 mod ledger;
+mod observe;
 
 use std::collections::BTreeMap;
 use std::os::unix::process::CommandExt;
@@ -40,10 +41,8 @@ use std::time::Duration;
 use anyhow::{Context, Result, bail};
 use clap::Parser;
 use exo_actuate::emulator::{Emulator, EmulatorConfig};
-use exo_shared::bus::Bus;
-use exo_shared::payload::{ActuatorEvent, AssistCommand, Frame, Prediction};
+use exo_shared::clock;
 use exo_shared::shutdown::Shutdown;
-use exo_shared::{clock, topics};
 use exo_supervisor::Pipeline;
 use exo_supervisor::control::{Client, Request, Response, StatusReport};
 use rand::seq::SliceRandom;
@@ -51,7 +50,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use ledger::{Figures, Ledger};
+use ledger::Figures;
+use observe::{Observers, SharedLedger};
 
 const MS: u64 = 1_000_000;
 
@@ -348,11 +348,8 @@ fn run(args: Args) -> Result<bool> {
     let pipeline_file = write_pipeline(&args, &prefix, &dataset, &out, &board_path)?;
     let sup_log = out.join("supervisor.log");
 
-    let bus = Bus::open_with_prefix("exo-chaos", &prefix)?;
-    let frames = bus.observer(&topics::FRAMES, 128)?;
-    let predictions = bus.observer(&topics::PREDICTIONS, 128)?;
-    let commands = bus.observer(&topics::COMMANDS, 64)?;
-    let events = bus.observer(&topics::ACTUATOR_EVENTS, 256)?;
+    let ledger = SharedLedger::default();
+    let observers = Observers::start(&prefix, ledger.clone())?;
 
     println!(
         "exo-chaos: {} s on bus {prefix:?}, replaying {}, seed {}, board {board_path}",
@@ -370,7 +367,6 @@ fn run(args: Args) -> Result<bool> {
         ..Counts::default()
     };
     let mut rng = ChaCha8Rng::seed_from_u64(args.seed);
-    let mut ledger = Ledger::new();
     let t0 = clock::now_ns();
     let end = t0 + (args.duration * 1e9) as u64;
     // No new action in the last seconds: the last one must be seen to settle.
@@ -414,20 +410,12 @@ fn run(args: Args) -> Result<bool> {
                 sup_log.display()
             );
         }
-        frames.wait(Duration::from_millis(100))?;
-        frames.drain(|f: &Frame| ledger.frame(f))?;
-        predictions.drain(|p: &Prediction| ledger.prediction(p))?;
-        events.drain(|e: &ActuatorEvent| ledger.event(e))?;
-        commands.drain(|c: &AssistCommand| ledger.command(c))?;
+        std::thread::sleep(Duration::from_millis(100));
     }
     println!("[{:7.2} s] pipeline up", since(clock::now_ns()));
 
     while !shutdown.requested() && clock::now_ns() < end {
-        frames.wait(Duration::from_millis(20))?;
-        frames.drain(|f: &Frame| ledger.frame(f))?;
-        predictions.drain(|p: &Prediction| ledger.prediction(p))?;
-        events.drain(|e: &ActuatorEvent| ledger.event(e))?;
-        commands.drain(|c: &AssistCommand| ledger.command(c))?;
+        std::thread::sleep(Duration::from_millis(20));
         let now = clock::now_ns();
 
         // The supervisor's view, every 100 ms.
@@ -444,7 +432,7 @@ fn run(args: Args) -> Result<bool> {
                                 .restarts_by_service
                                 .entry(s.name.clone())
                                 .or_default() += 1;
-                            ledger.back(&s.name);
+                            ledger.lock().back(&s.name);
                             println!("[{:7.2} s] {} back (pid {pid})", since(now), s.name);
                         }
                     }
@@ -460,7 +448,7 @@ fn run(args: Args) -> Result<bool> {
                         match sw.phase.as_str() {
                             "done" => {
                                 if let Some(f) = sw.from_frame {
-                                    ledger.handover(f);
+                                    ledger.lock().handover(f);
                                 }
                                 if sw.rollback {
                                     counts.rollbacks_done += 1;
@@ -513,7 +501,9 @@ fn run(args: Args) -> Result<bool> {
                     last_pid.clear();
                     status = None;
                     // From its start on the pipeline must be latched.
-                    ledger.latch_open(t, "supervisor restarted after kill -9");
+                    ledger
+                        .lock()
+                        .latch_open(t, "supervisor restarted after kill -9");
                     println!(
                         "[{:7.2} s] exo-supervisor started again ({:.0} ms after the kill)",
                         since(t),
@@ -528,7 +518,7 @@ fn run(args: Args) -> Result<bool> {
                 });
                 if up {
                     let st = status.as_ref().expect("checked");
-                    ledger.back("supervisor");
+                    ledger.lock().back("supervisor");
                     println!(
                         "[{:7.2} s] pipeline up again after {:.0} ms: e-stop {} ({})",
                         since(now),
@@ -554,8 +544,8 @@ fn run(args: Args) -> Result<bool> {
             Phase::Latched { clear_at } => {
                 if now >= *clear_at {
                     let t = clock::now_ns();
-                    ledger.latch_close(t);
-                    ledger.arm(t);
+                    ledger.lock().latch_close(t);
+                    ledger.lock().arm(t);
                     let r = sup
                         .as_ref()
                         .map(|s| s.request(&Request::ClearEstop))
@@ -585,7 +575,7 @@ fn run(args: Args) -> Result<bool> {
             && now >= quiet_until
             && now < last_action
             && !swap_running
-            && ledger.recovered()
+            && ledger.lock().recovered()
             && all_running
         {
             if round.is_empty() {
@@ -603,7 +593,7 @@ fn run(args: Args) -> Result<bool> {
                     let _ = child.kill();
                     let t = clock::now_ns();
                     let _ = child.wait();
-                    ledger.latched_disruption("supervisor", pid, t);
+                    ledger.lock().latched_disruption("supervisor", pid, t);
                     *counts
                         .kills_by_service
                         .entry("supervisor".into())
@@ -621,7 +611,7 @@ fn run(args: Args) -> Result<bool> {
                         // SAFETY: a signal to a process of the pipeline we started.
                         unsafe { libc::kill(pid as i32, libc::SIGKILL) };
                         killed.insert(pid);
-                        ledger.kill(&name, pid, clock::now_ns());
+                        ledger.lock().kill(&name, pid, clock::now_ns());
                         *counts.kills_by_service.entry(name.clone()).or_default() += 1;
                         println!("[{:7.2} s] kill -9 {name} (pid {pid})", since(now));
                     }
@@ -644,8 +634,8 @@ fn run(args: Args) -> Result<bool> {
                         counts.estops_unconfirmed += 1;
                     }
                     // Latched from the confirmation on: no motor may start after it.
-                    ledger.latched_disruption("estop", 0, now);
-                    ledger.latch_open(t, "operator e-stop");
+                    ledger.lock().latched_disruption("estop", 0, now);
+                    ledger.lock().latch_open(t, "operator e-stop");
                     phase = Phase::Latched {
                         clear_at: t + hold_ns,
                     };
@@ -688,13 +678,13 @@ fn run(args: Args) -> Result<bool> {
         }
         if now >= next_line {
             next_line = now + 10_000 * MS;
-            ledger.motor_log(
+            ledger.lock().motor_log(
                 board
                     .motor_log()
                     .iter()
                     .map(|m| (m.t_host_ns, m.side, m.torque_permille)),
             );
-            let f = ledger.figures(allowance_ns, 1_000 * MS);
+            let f = ledger.lock().figures(allowance_ns, 1_000 * MS);
             println!(
                 "[{:7.2} s] frames {} acted {} | lost: swaps {} outages {} other {} | swaps {} \
                  rollbacks {} | kills {} estops {} | assists {} stale {} latched {}",
@@ -717,13 +707,9 @@ fn run(args: Args) -> Result<bool> {
     let duration_s = clock::secs(clock::now_ns() - t0);
     // The last samples in flight.
     std::thread::sleep(Duration::from_millis(100));
-    frames.drain(|f: &Frame| ledger.frame(f))?;
-    predictions.drain(|p: &Prediction| ledger.prediction(p))?;
-    events.drain(|e: &ActuatorEvent| ledger.event(e))?;
-    commands.drain(|c: &AssistCommand| ledger.command(c))?;
     if let Phase::Latched { .. } = phase {
         // Ended while latched (a requested stop): the latch ends with the run.
-        ledger.latch_close(clock::now_ns());
+        ledger.lock().latch_close(clock::now_ns());
     }
     if let Some(s) = sup.take() {
         match s.stop(Duration::from_secs(30)) {
@@ -732,7 +718,7 @@ fn run(args: Args) -> Result<bool> {
         }
     }
     // The motor log, complete: the pipeline is gone.
-    ledger.motor_log(
+    ledger.lock().motor_log(
         board
             .motor_log()
             .iter()
@@ -740,12 +726,12 @@ fn run(args: Args) -> Result<bool> {
     );
     board.stop();
     // Our observers' node last; then nothing of the bus is left in /dev/shm.
-    drop((frames, predictions, commands, events, bus));
+    observers.finish()?;
     if let Err(e) = exo_supervisor::nodes::remove_idle_bus(&prefix) {
         tracing::debug!("{e}");
     }
 
-    let figures = ledger.figures(allowance_ns, 1_000 * MS);
+    let figures = ledger.lock().figures(allowance_ns, 1_000 * MS);
     let mut failures = failures_seen;
     if figures.frames_lost_in_swaps > 0 {
         failures.push(format!(
@@ -900,8 +886,12 @@ fn print_report(r: &Report) {
         }
     }
     println!(
-        "duplicates      {} frames acted on twice ({} frames had two active predictions)",
-        f.duplicate_acted_frames, f.frames_with_two_active
+        "duplicates      {} frames acted on twice ({} frames had two active predictions); \
+         {} frames published again by a restarted resampler ({} with other held values)",
+        f.duplicate_acted_frames,
+        f.frames_with_two_active,
+        f.frames_republished,
+        f.frames_republished_gap_changed
     );
     println!(
         "assists         {} motor starts on the board ({} commands), {} from stale data \
@@ -915,6 +905,13 @@ fn print_report(r: &Report) {
         f.commands_during_latched_estop,
         f.predicted_onsets_while_latched
     );
+    if let Some(ms) = f.latest_start_past_horizon_ms {
+        println!(
+            "  the latest fresh motor start came {ms:.1} ms after the end of its prediction's \
+             horizon (stale beyond {:.0} ms)",
+            f.stale_allowance_ms
+        );
+    }
     for b in f.stale_assists.iter().take(10) {
         println!(
             "  frame {} ({}): {}",
