@@ -44,9 +44,9 @@ impl HopCollect {
     }
 
     /// Adds a run of any row ([`Mech`] names, [`TIMER`], [`TIMER_RT`]).
-    pub fn add_row(&mut self, name: &'static str, mut latencies: Vec<u64>, lost: usize) {
+    pub fn add_row(&mut self, name: &'static str, latencies: Vec<u64>, lost: usize) {
         let e = self.runs.entry(name).or_default();
-        e.0.push(summarize(&mut latencies));
+        e.0.push(summarize(&latencies));
         e.1 += lost;
     }
 

@@ -4,13 +4,17 @@
 //! [`Runs`] keeps the per-run [`Summary`]s of one quantity and reports, for p50, p99 and max
 //! separately, the median over the runs together with the smallest and largest run value.
 
-use exo_observe::stats::Summary;
+use exo_observe::stats::{Samples, Summary};
 use serde::Serialize;
 
-/// p50 / p99 / max of a set of durations, ns (nearest-rank on the sorted set).
-pub fn summarize(values: &mut [u64]) -> Summary {
-    let max = values.iter().copied().max().unwrap_or(0);
-    Summary::of(values, values.len() as u64, max)
+/// p50 / p99 / max of a set of durations, ns (through the observers' HdrHistogram: within
+/// 0.1 %, the maximum exact).
+pub fn summarize(values: &[u64]) -> Summary {
+    let mut s = Samples::default();
+    for &v in values {
+        s.push(v);
+    }
+    s.summary()
 }
 
 /// Median of `v` (the mean of the two middle values for an even count); 0 for none.
@@ -160,10 +164,12 @@ mod tests {
 
     #[test]
     fn summarize_and_format() {
-        let mut v: Vec<u64> = (1..=100).map(|i| i * 1000).collect();
-        let s = summarize(&mut v);
-        assert_eq!((s.p50_ns, s.p99_ns, s.max_ns), (51_000, 99_000, 100_000));
-        assert_eq!(summarize(&mut []).count, 0);
+        let v: Vec<u64> = (1..=100).map(|i| i * 1000).collect();
+        let s = summarize(&v);
+        let near = |got: u64, want: u64| got.abs_diff(want) * 1000 <= want;
+        assert!(near(s.p50_ns, 50_000) && near(s.p99_ns, 99_000), "{s:?}");
+        assert_eq!(s.max_ns, 100_000);
+        assert_eq!(summarize(&[]).count, 0);
         assert_eq!(fmt_us(1234.5), "1234");
         assert_eq!(fmt_us(12.345), "12.3");
         assert_eq!(fmt_us(1.2345), "1.23");

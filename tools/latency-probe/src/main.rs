@@ -341,7 +341,7 @@ fn report(chain: &Chain, horizon: u32, args: &Args, active: Option<&Active>) -> 
     if let Some(p) = &args.histogram {
         let panels: Vec<String> = Hop::ALL
             .iter()
-            .map(|&h| svg::histogram(h.name(), chain.samples(h).values(), 360.0, 180.0))
+            .map(|&h| svg::histogram(h.name(), chain.samples(h).histogram(), 360.0, 180.0))
             .collect();
         std::fs::write(p, svg::grid(&panels, 3, 360.0, 180.0))
             .with_context(|| format!("writing {}", p.display()))?;

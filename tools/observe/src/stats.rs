@@ -1,21 +1,42 @@
-//! Duration samples with percentiles.
+//! Duration samples with percentiles, kept in HdrHistograms (`hdrhistogram`, what latency
+//! tooling uses): bounded memory whatever the run's length, 3 significant digits (a percentile
+//! is within 0.1 % of the sample's value), the exact maximum kept beside it.
 
-/// Durations in ns. Keeps every sample up to a capacity (then every other one is thinned
-/// out, keeping the distribution), plus a window of the samples since the last
+use hdrhistogram::Histogram;
+
+/// Significant digits of the histograms: values within 0.1 % share a bucket.
+const SIGFIG: u8 = 3;
+
+fn histogram() -> Histogram<u64> {
+    // Auto-resizing: grows to the largest value recorded (a clock jump included).
+    Histogram::new(SIGFIG).expect("3 significant digits are within hdrhistogram's 0..=5")
+}
+
+/// Records `ns` (growing the histogram; at its 2^63 limit the largest trackable value).
+fn record(h: &mut Histogram<u64>, ns: u64) {
+    if h.record(ns).is_err() {
+        h.saturating_record(ns);
+    }
+}
+
+/// Durations in ns: everything so far, plus a window of the samples since the last
 /// [`Samples::take_window`] for per-second lines.
 #[derive(Debug, Clone)]
 pub struct Samples {
-    all: Vec<u64>,
-    window: Vec<u64>,
-    capacity: usize,
-    stride: usize,
-    seen: u64,
+    all: Histogram<u64>,
+    window: Histogram<u64>,
     max: u64,
+    window_max: u64,
 }
 
 impl Default for Samples {
     fn default() -> Self {
-        Self::with_capacity(200_000)
+        Self {
+            all: histogram(),
+            window: histogram(),
+            max: 0,
+            window_max: 0,
+        }
     }
 }
 
@@ -30,19 +51,17 @@ pub struct Summary {
 }
 
 impl Summary {
-    /// Percentiles of `v` (sorted in place).
-    pub fn of(v: &mut [u64], count: u64, max: u64) -> Self {
-        if v.is_empty() {
+    /// Percentiles of `h` (to its precision); `max` is the exact largest sample.
+    fn of(h: &Histogram<u64>, max: u64) -> Self {
+        if h.is_empty() {
             return Self::default();
         }
-        v.sort_unstable();
-        let q = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
         Self {
-            count,
-            p50_ns: q(0.50),
-            p99_ns: q(0.99),
-            max_ns: max.max(*v.last().unwrap()),
-            mean_ns: v.iter().map(|&x| x as f64).sum::<f64>() / v.len() as f64,
+            count: h.len(),
+            p50_ns: h.value_at_quantile(0.50).min(max),
+            p99_ns: h.value_at_quantile(0.99).min(max),
+            max_ns: max,
+            mean_ns: h.mean(),
         }
     }
 
@@ -63,36 +82,12 @@ impl Summary {
 }
 
 impl Samples {
-    pub fn with_capacity(capacity: usize) -> Self {
-        Self {
-            all: Vec::with_capacity(capacity.min(1 << 16)),
-            window: Vec::with_capacity(1024),
-            capacity: capacity.max(16),
-            stride: 1,
-            seen: 0,
-            max: 0,
-        }
-    }
-
     /// Adds one duration.
     pub fn push(&mut self, ns: u64) {
-        self.seen += 1;
+        record(&mut self.all, ns);
+        record(&mut self.window, ns);
         self.max = self.max.max(ns);
-        if self.window.len() < 100_000 {
-            self.window.push(ns);
-        }
-        if self.seen.is_multiple_of(self.stride as u64) {
-            if self.all.len() == self.capacity {
-                // thin out: keep every other sample, take half as many from now on
-                let mut i = 0;
-                self.all.retain(|_| {
-                    i += 1;
-                    i % 2 == 0
-                });
-                self.stride *= 2;
-            }
-            self.all.push(ns);
-        }
+        self.window_max = self.window_max.max(ns);
     }
 
     /// Adds a signed duration if it is not negative (clock mismatches are not latencies).
@@ -103,25 +98,24 @@ impl Samples {
     }
 
     pub fn count(&self) -> u64 {
-        self.seen
+        self.all.len()
     }
 
     /// Summary of everything so far.
     pub fn summary(&self) -> Summary {
-        let mut v = self.all.clone();
-        Summary::of(&mut v, self.seen, self.max)
+        Summary::of(&self.all, self.max)
     }
 
     /// Summary of the samples since the last call, and a new window.
     pub fn take_window(&mut self) -> Summary {
-        let n = self.window.len() as u64;
-        let s = Summary::of(&mut self.window, n, 0);
-        self.window.clear();
+        let s = Summary::of(&self.window, self.window_max);
+        self.window.reset();
+        self.window_max = 0;
         s
     }
 
-    /// All kept samples (for histograms).
-    pub fn values(&self) -> &[u64] {
+    /// Everything so far, as a histogram (for plots).
+    pub fn histogram(&self) -> &Histogram<u64> {
         &self.all
     }
 }
@@ -129,6 +123,11 @@ impl Samples {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Within hdrhistogram's precision of `want`.
+    fn near(got: u64, want: u64) -> bool {
+        got.abs_diff(want) * 1000 <= want
+    }
 
     #[test]
     fn percentiles() {
@@ -138,23 +137,33 @@ mod tests {
         }
         let m = s.summary();
         assert_eq!(m.count, 100);
-        assert_eq!(m.p50_ns, 51_000);
-        assert_eq!(m.p99_ns, 99_000);
+        assert!(near(m.p50_ns, 50_000), "{}", m.p50_ns);
+        assert!(near(m.p99_ns, 99_000), "{}", m.p99_ns);
         assert_eq!(m.max_ns, 100_000);
-        assert_eq!(s.take_window().count, 100);
+        assert!((m.mean_ns - 50_500.0).abs() < 50.0, "{}", m.mean_ns);
+        let w = s.take_window();
+        assert_eq!((w.count, w.max_ns), (100, 100_000));
         assert_eq!(s.take_window().count, 0);
+        s.push(7);
+        let w = s.take_window();
+        assert_eq!((w.count, w.p50_ns, w.max_ns), (1, 7, 7));
+        assert_eq!(s.summary().count, 101);
     }
 
     #[test]
-    fn thinning_keeps_the_distribution() {
-        let mut s = Samples::with_capacity(100);
-        for i in 0..10_000u64 {
-            s.push(i % 100);
+    fn a_long_run_keeps_its_distribution_in_bounded_memory() {
+        let mut s = Samples::default();
+        for i in 0..1_000_000u64 {
+            s.push(1_000_000 + (i % 1000) * 10_000);
         }
         let m = s.summary();
-        assert_eq!(m.count, 10_000);
-        assert!(s.values().len() <= 100);
-        assert!((40..=60).contains(&m.p50_ns), "{}", m.p50_ns);
-        assert_eq!(m.max_ns, 99);
+        assert_eq!(m.count, 1_000_000);
+        assert!(near(m.p50_ns, 5_990_000), "{}", m.p50_ns);
+        assert_eq!(m.max_ns, 10_990_000);
+        // The histogram's buckets, not a million samples.
+        assert!(s.histogram().distinct_values() < 20_000);
+        // A clock jump of an hour is recorded, not a panic.
+        s.push(3_600_000_000_000);
+        assert_eq!(s.summary().max_ns, 3_600_000_000_000);
     }
 }

@@ -1,11 +1,13 @@
-//! Small hand-written SVG figures (no plotting dependency): histograms of hop latencies.
+//! Small hand-written SVG figures: histograms of hop latencies.
 
 use std::fmt::Write as _;
 
 use exo_svg::esc;
+use hdrhistogram::Histogram;
 
-/// A histogram of durations (ns) as an SVG panel `w` × `h` px, titled `title`, x axis in ms.
-pub fn histogram(title: &str, values_ns: &[u64], w: f64, h: f64) -> String {
+/// A histogram of durations (ns, as recorded in [`crate::Samples`]) as an SVG panel `w` × `h`
+/// px, titled `title`, x axis in ms.
+pub fn histogram(title: &str, values_ns: &Histogram<u64>, w: f64, h: f64) -> String {
     let mut s = String::new();
     let (ml, mr, mt, mb) = (50.0, 10.0, 24.0, 34.0);
     let _ = write!(
@@ -23,16 +25,16 @@ pub fn histogram(title: &str, values_ns: &[u64], w: f64, h: f64) -> String {
         );
         return s;
     }
-    let mut v: Vec<f64> = values_ns.iter().map(|&x| x as f64 / 1e6).collect();
-    v.sort_by(|a, b| a.total_cmp(b));
+    let ms = |ns: u64| ns as f64 / 1e6;
     // range: up to p99.9 so one outlier does not squash the plot
-    let lo = v[0];
-    let hi = v[((v.len() - 1) as f64 * 0.999) as usize].max(lo + 1e-3);
+    let lo = ms(values_ns.min());
+    let hi = ms(values_ns.value_at_quantile(0.999)).max(lo + 1e-3);
     let bins = 40usize;
-    let mut counts = vec![0usize; bins];
-    for &x in &v {
-        let b = (((x - lo) / (hi - lo)) * bins as f64) as usize;
-        counts[b.min(bins - 1)] += 1;
+    let mut counts = vec![0u64; bins];
+    for v in values_ns.iter_recorded() {
+        let x = ms(values_ns.median_equivalent(v.value_iterated_to()));
+        let b = ((((x - lo) / (hi - lo)) * bins as f64).max(0.0)) as usize;
+        counts[b.min(bins - 1)] += v.count_at_value();
     }
     let cmax = *counts.iter().max().unwrap() as f64;
     let pw = w - ml - mr;
@@ -49,7 +51,7 @@ pub fn histogram(title: &str, values_ns: &[u64], w: f64, h: f64) -> String {
             bh
         );
     }
-    let q = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+    let q = |p: f64| ms(values_ns.value_at_quantile(p));
     for (p, color) in [(0.5, "#2a2"), (0.99, "#d22")] {
         let x = ml + pw * ((q(p) - lo) / (hi - lo)).clamp(0.0, 1.0);
         let _ = write!(
@@ -72,7 +74,7 @@ pub fn histogram(title: &str, values_ns: &[u64], w: f64, h: f64) -> String {
         ml + pw,
         mt + ph + 14.0,
         mt + 12.0,
-        v.len()
+        values_ns.len()
     );
     s
 }
@@ -105,11 +107,17 @@ mod tests {
 
     #[test]
     fn histogram_is_svg_with_bars_and_percentiles() {
-        let v: Vec<u64> = (0..1000).map(|i| 1_000_000 + i * 1000).collect();
+        let mut v = crate::Samples::default();
+        for i in 0..1000 {
+            v.push(1_000_000 + i * 1000);
+        }
+        let p50 = v.summary().p50_ns as f64 / 1e6;
+        assert!((p50 - 1.5).abs() < 0.002, "{p50}");
+        let empty = crate::Samples::default();
         let doc = grid(
             &[
-                histogram("a<b", &v, 300.0, 150.0),
-                histogram("empty", &[], 300.0, 150.0),
+                histogram("a<b", v.histogram(), 300.0, 150.0),
+                histogram("empty", empty.histogram(), 300.0, 150.0),
             ],
             2,
             300.0,
@@ -117,7 +125,8 @@ mod tests {
         );
         assert!(doc.starts_with("<svg"));
         assert!(doc.contains("a&lt;b"));
-        assert!(doc.contains("p50 1.500"), "{doc}");
+        assert!(doc.contains(&format!("p50 {p50:.3}")), "{doc}");
+        assert!(doc.contains("n=1000"), "{doc}");
         assert!(doc.contains("no samples"));
         assert_eq!(doc.matches("fill=\"#4a7ab5\"").count(), 40);
     }
