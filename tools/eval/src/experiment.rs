@@ -1,6 +1,6 @@
 //! The experiment driver: reads the dataset, trains what is needed with [`exo_train`], runs the
 //! test trials through the models ([`crate::trace`]), scores them ([`crate::summary`]) and writes
-//! every output ([`crate::report`]).
+//! every output ([`crate::report`]); what it produced is a [`crate::metrics::Report`].
 //!
 //! * `sweep`: one model per point of the n-curve (n ∈ `n_values`, s = 20) and of the s-curve
 //!   (n = 20, s ∈ `s_values`), the shared point (20, 20) trained once; the pooled split (every
@@ -26,23 +26,19 @@ use exo_train::data::{self, Data, Split};
 use exo_train::eval::unit_to_newton;
 use exo_train::train::TrainConfig;
 use exo_train::{Outcome, train_and_save};
-use serde::Serialize;
 
-use crate::summary::{self, Evaluation};
+use crate::metrics::{
+    DatasetInfo, ModelInfo, QUICK_PATIENCE, QUICK_SUBJECT_EPOCHS, QUICK_SWEEP_EPOCHS,
+    QUICK_SWEEP_STRIDE, QUICK_SWEEP_SUBJECTS, Report, Settings, SweepPoint, SweepResult,
+    SweepSettings, TraceInfo,
+};
+use crate::summary;
 use crate::timing::{self, TrialTiming};
 use crate::trace::{self, TrialInput, TrialRun};
 use crate::{EvalError, paper, report};
 
 /// The fixed s of the n-curve and the fixed n of the s-curve (the paper's choice).
 pub const CURVE_FIXED: usize = 20;
-/// `--quick`: the sweep uses the first this many subjects...
-pub const QUICK_SWEEP_SUBJECTS: usize = 3;
-/// ... windows every 10 frames, at most 10 epochs, patience 3.
-pub const QUICK_SWEEP_STRIDE: usize = 10;
-pub const QUICK_SWEEP_EPOCHS: usize = 10;
-/// `--quick`: per-subject models: all subjects, windows every 5 frames, at most 15 epochs.
-pub const QUICK_SUBJECT_EPOCHS: usize = 15;
-pub const QUICK_PATIENCE: usize = 3;
 
 /// What to do (the command line).
 #[derive(Debug, Clone)]
@@ -99,113 +95,6 @@ impl Options {
             command: String::new(),
         }
     }
-}
-
-/// The settings actually used (in `metrics.json` and `results.md`).
-#[derive(Debug, Clone, Serialize)]
-pub struct Settings {
-    pub quick: bool,
-    pub jobs: usize,
-    pub seed: u64,
-    pub sweep: Option<SweepSettings>,
-    /// Training of the per-subject models (None with `--model`).
-    pub per_subject: Option<TrainConfig>,
-    pub model: Option<String>,
-    pub gait: GaitConfig,
-    /// Start of walking: a pause of at least this long with both feet loaded, s.
-    pub start_pause_s: f64,
-    /// Onsets further apart than this are not matched, s.
-    pub match_window_s: f64,
-}
-
-#[derive(Debug, Clone, Serialize)]
-pub struct SweepSettings {
-    pub subjects: Vec<String>,
-    pub split: String,
-    pub n_values: Vec<usize>,
-    pub s_values: Vec<usize>,
-    /// n and s are replaced per point.
-    pub train: TrainConfig,
-}
-
-/// One trained point of a curve (errors on the pooled test trials of the sweep subjects).
-#[derive(Debug, Clone, Serialize)]
-pub struct SweepPoint {
-    pub n: usize,
-    pub s: usize,
-    pub mae_n: f64,
-    pub rmse_n: f64,
-    pub mae_pct_bw: Option<f64>,
-    /// Mean |predicted − measured| swing onset over all onsets (exo-train's matching), ms.
-    pub onset_abs_ms: Option<f64>,
-    pub onsets_matched: usize,
-    pub onsets_missed: usize,
-    pub test_frames: usize,
-    pub train_windows: usize,
-    pub epochs_run: usize,
-    pub best_epoch: usize,
-    pub train_secs: f64,
-}
-
-#[derive(Debug, Clone, Serialize)]
-pub struct SweepResult {
-    pub n_curve: Vec<SweepPoint>,
-    pub s_curve: Vec<SweepPoint>,
-}
-
-/// A model used for (c)-(e).
-#[derive(Debug, Clone, Serialize)]
-pub struct ModelInfo {
-    /// Subject id, or the model file.
-    pub label: String,
-    pub model_id: String,
-    pub n: usize,
-    pub s: usize,
-    pub test_trials: Vec<String>,
-    pub epochs_run: Option<usize>,
-    pub best_epoch: Option<usize>,
-    pub train_windows: Option<usize>,
-    pub train_secs: Option<f64>,
-}
-
-#[derive(Debug, Clone, Serialize)]
-pub struct DatasetInfo {
-    pub path: String,
-    pub description: String,
-    pub subjects: Vec<String>,
-    pub trials: usize,
-    pub frames: usize,
-    pub force_unit: String,
-    pub cells: Vec<String>,
-    pub switch_column: bool,
-    pub body_mass_kg: BTreeMap<String, Option<f64>>,
-}
-
-/// The trace figure's trial and time span.
-#[derive(Debug, Clone, Serialize)]
-pub struct TraceInfo {
-    pub trial: String,
-    pub from_s: f64,
-    pub to_s: f64,
-}
-
-/// Everything `metrics.json` holds.
-#[derive(Debug, Clone, Serialize)]
-pub struct Report {
-    pub tool: String,
-    pub command: String,
-    pub dataset: DatasetInfo,
-    /// "per-subject models" or "given model".
-    pub mode: String,
-    pub settings: Settings,
-    pub sweep: Option<SweepResult>,
-    pub evaluation: Evaluation,
-    pub models: Vec<ModelInfo>,
-    pub trace: TraceInfo,
-    pub files: Vec<String>,
-    pub notes: Vec<String>,
-    pub paper: paper::PaperNumbers,
-    pub wall_s: f64,
 }
 
 /// Runs `f(0..count)` on up to `jobs` threads; the results in index order, or the first error.

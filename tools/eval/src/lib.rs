@@ -21,6 +21,7 @@
 
 pub mod experiment;
 pub mod kfold;
+pub mod metrics;
 pub mod paper;
 pub mod predictions;
 pub mod report;

@@ -9,6 +9,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand, ValueEnum};
 use exo_eval::experiment::{self, Options};
 use exo_eval::kfold::{self, KfoldOptions, Over};
+use exo_eval::metrics;
 use exo_eval::predictions::{self, PredictOptions};
 use exo_predict::gait::GaitConfig;
 
@@ -219,8 +220,8 @@ fn kfold_main(a: KfoldArgs) -> anyhow::Result<()> {
         ..Default::default()
     };
     if a.quick {
-        train.epochs = experiment::QUICK_SUBJECT_EPOCHS;
-        train.patience = experiment::QUICK_PATIENCE;
+        train.epochs = metrics::QUICK_SUBJECT_EPOCHS;
+        train.patience = metrics::QUICK_PATIENCE;
     }
     if let Some(e) = a.epochs {
         train.epochs = e;
@@ -374,7 +375,7 @@ fn main() -> anyhow::Result<()> {
         args.out.join("results.md").display()
     );
     if let Some(sw) = &report.sweep {
-        let pts = |v: &[experiment::SweepPoint], n: bool| {
+        let pts = |v: &[metrics::SweepPoint], n: bool| {
             v.iter()
                 .map(|p| {
                     format!(

@@ -17,7 +17,7 @@ use std::path::Path;
 
 use exo_shared::payload::event;
 
-use crate::experiment::{Report, SweepPoint};
+use crate::metrics::{self, Report, SweepPoint};
 use crate::svg::{self, BoxChart, BoxSeries, Chart, RefLine, Series};
 use crate::timing::{SwitchDiffs, TimingStats, TrialTiming, switch_diffs};
 use crate::trace::TrialRun;
@@ -949,11 +949,11 @@ pub fn markdown(r: &Report) -> String {
             md,
             "- `--quick`: sweep on the first {} subjects, windows every {} frames, at most {} epochs; per-subject models on all \
              subjects with at most {} epochs; patience {} (explicit `--epochs`, `--stride`, `--sweep-subjects` override these)",
-            crate::experiment::QUICK_SWEEP_SUBJECTS,
-            crate::experiment::QUICK_SWEEP_STRIDE,
-            crate::experiment::QUICK_SWEEP_EPOCHS,
-            crate::experiment::QUICK_SUBJECT_EPOCHS,
-            crate::experiment::QUICK_PATIENCE
+            metrics::QUICK_SWEEP_SUBJECTS,
+            metrics::QUICK_SWEEP_STRIDE,
+            metrics::QUICK_SWEEP_EPOCHS,
+            metrics::QUICK_SUBJECT_EPOCHS,
+            metrics::QUICK_PATIENCE
         );
     }
     if !r.notes.is_empty() {

@@ -53,6 +53,7 @@
 pub mod childwatch;
 pub mod control;
 pub mod error;
+mod fd;
 pub mod nodes;
 pub mod pipeline;
 pub mod process;

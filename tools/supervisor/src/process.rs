@@ -26,7 +26,7 @@
 
 use std::fs::{File, OpenOptions};
 use std::io::{self, Read, Seek, SeekFrom, Write};
-use std::os::fd::{AsRawFd, FromRawFd, OwnedFd, RawFd};
+use std::os::fd::{AsRawFd, OwnedFd, RawFd};
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
@@ -35,6 +35,7 @@ use std::time::Duration;
 use exo_shared::clock;
 
 use crate::error::SupervisorError;
+use crate::fd;
 use crate::pipeline::ServiceSpec;
 use crate::tuning::{self, TuningFailure};
 
@@ -126,30 +127,9 @@ fn os_err<'a>(
     }
 }
 
-/// Moves `fd` to a number >= 3 (close-on-exec) if it is a standard descriptor, so the child's
-/// stdio setup cannot clobber it (only possible when the supervisor runs with closed stdio).
-pub(crate) fn above_stdio(fd: OwnedFd) -> io::Result<OwnedFd> {
-    if fd.as_raw_fd() >= 3 {
-        return Ok(fd);
-    }
-    // SAFETY: plain fcntl on a descriptor we own.
-    let n = unsafe { libc::fcntl(fd.as_raw_fd(), libc::F_DUPFD_CLOEXEC, 10) };
-    if n < 0 {
-        return Err(io::Error::last_os_error());
-    }
-    // SAFETY: `n` is a fresh descriptor owned by nobody else.
-    Ok(unsafe { OwnedFd::from_raw_fd(n) })
-}
-
 /// A close-on-exec pipe: (read end, non-blocking; write end).
 fn ready_pipe() -> io::Result<(OwnedFd, OwnedFd)> {
-    let mut fds = [0 as RawFd; 2];
-    // SAFETY: `fds` has room for the two descriptors.
-    if unsafe { libc::pipe2(fds.as_mut_ptr(), libc::O_CLOEXEC | libc::O_NONBLOCK) } != 0 {
-        return Err(io::Error::last_os_error());
-    }
-    // SAFETY: pipe2 just created both descriptors; we are their only owner.
-    let (r, w) = unsafe { (OwnedFd::from_raw_fd(fds[0]), OwnedFd::from_raw_fd(fds[1])) };
+    let (r, w) = fd::pipe()?;
     // The child gets the write end blocking (a plain `echo >&fd` must not see EAGAIN).
     // SAFETY: fcntl on a descriptor we own.
     unsafe {
@@ -158,7 +138,7 @@ fn ready_pipe() -> io::Result<(OwnedFd, OwnedFd)> {
             return Err(io::Error::last_os_error());
         }
     }
-    Ok((above_stdio(r)?, above_stdio(w)?))
+    Ok((r, w))
 }
 
 /// Result of looking at the readiness pipe.
@@ -249,7 +229,7 @@ pub fn spawn(req: &SpawnRequest) -> Result<Proc, SupervisorError> {
         .append(true)
         .open(req.log_path)
         .map_err(log_err)?;
-    let log = File::from(above_stdio(OwnedFd::from(log)).map_err(log_err)?);
+    let log = File::from(fd::above_stdio(OwnedFd::from(log)).map_err(log_err)?);
     let stdout = log.try_clone().map_err(log_err)?;
     let stderr = log.try_clone().map_err(log_err)?;
 

@@ -23,7 +23,7 @@
 //! [`TuningFailure`] naming the service, the knob and the errno.
 
 use std::io;
-use std::os::fd::{AsRawFd, FromRawFd, OwnedFd, RawFd};
+use std::os::fd::{AsRawFd, OwnedFd, RawFd};
 
 /// Environment variable set to `1` for a service with `lock_memory = true`: a request to call
 /// `mlockall(MCL_CURRENT | MCL_FUTURE)` at startup (the supervisor cannot do it across exec).
@@ -191,18 +191,8 @@ pub fn prepare(tuning: &Tuning) -> io::Result<Option<(Prepared, Report)>> {
         }
         Some(set)
     };
-    let mut fds = [0 as RawFd; 2];
-    // SAFETY: `fds` has room for both descriptors.
-    if unsafe { libc::pipe2(fds.as_mut_ptr(), libc::O_CLOEXEC | libc::O_NONBLOCK) } != 0 {
-        return Err(io::Error::last_os_error());
-    }
-    // SAFETY: pipe2 just created both; we are their only owner.
-    let (r, w) = unsafe { (OwnedFd::from_raw_fd(fds[0]), OwnedFd::from_raw_fd(fds[1])) };
     // Not a standard descriptor, which the child's stdio setup (before pre_exec) would clobber.
-    let (r, w) = (
-        crate::process::above_stdio(r)?,
-        crate::process::above_stdio(w)?,
-    );
+    let (r, w) = crate::fd::pipe()?;
     // The write end is non-blocking too: a full pipe (impossible with three records) must not
     // hang the child before exec.
     let prepared = Prepared {
