@@ -1,6 +1,7 @@
 //! Duration samples with percentiles, kept in HdrHistograms (`hdrhistogram`, what latency
 //! tooling uses): bounded memory whatever the run's length, 3 significant digits (a percentile
-//! is within 0.1 % of the sample's value), the exact maximum kept beside it.
+//! is within 0.1 % of the sample's value), the exact maximum and sum (hence the mean) kept
+//! beside it.
 
 use hdrhistogram::Histogram;
 
@@ -27,6 +28,9 @@ pub struct Samples {
     window: Histogram<u64>,
     max: u64,
     window_max: u64,
+    /// Exact sums of the samples (the histogram's mean is its buckets' midpoints').
+    sum: u128,
+    window_sum: u128,
 }
 
 impl Default for Samples {
@@ -36,6 +40,8 @@ impl Default for Samples {
             window: histogram(),
             max: 0,
             window_max: 0,
+            sum: 0,
+            window_sum: 0,
         }
     }
 }
@@ -51,8 +57,9 @@ pub struct Summary {
 }
 
 impl Summary {
-    /// Percentiles of `h` (to its precision); `max` is the exact largest sample.
-    fn of(h: &Histogram<u64>, max: u64) -> Self {
+    /// Percentiles of `h` (to its precision); `max` and `sum` are the exact largest sample and
+    /// the exact sum.
+    fn of(h: &Histogram<u64>, max: u64, sum: u128) -> Self {
         if h.is_empty() {
             return Self::default();
         }
@@ -61,7 +68,7 @@ impl Summary {
             p50_ns: h.value_at_quantile(0.50).min(max),
             p99_ns: h.value_at_quantile(0.99).min(max),
             max_ns: max,
-            mean_ns: h.mean(),
+            mean_ns: sum as f64 / h.len() as f64,
         }
     }
 
@@ -88,6 +95,8 @@ impl Samples {
         record(&mut self.window, ns);
         self.max = self.max.max(ns);
         self.window_max = self.window_max.max(ns);
+        self.sum += u128::from(ns);
+        self.window_sum += u128::from(ns);
     }
 
     /// Adds a signed duration if it is not negative (clock mismatches are not latencies).
@@ -103,14 +112,15 @@ impl Samples {
 
     /// Summary of everything so far.
     pub fn summary(&self) -> Summary {
-        Summary::of(&self.all, self.max)
+        Summary::of(&self.all, self.max, self.sum)
     }
 
     /// Summary of the samples since the last call, and a new window.
     pub fn take_window(&mut self) -> Summary {
-        let s = Summary::of(&self.window, self.window_max);
+        let s = Summary::of(&self.window, self.window_max, self.window_sum);
         self.window.reset();
         self.window_max = 0;
+        self.window_sum = 0;
         s
     }
 
@@ -129,6 +139,19 @@ mod tests {
         got.abs_diff(want) * 1000 <= want
     }
 
+    /// Regression: the mean came from the histogram (bucket midpoints): 30 and 40 µs gave a
+    /// mean of 35.012 µs. The exact sum is kept beside it.
+    #[test]
+    fn the_mean_was_the_histograms_bucket_midpoints_not_the_samples() {
+        let mut s = Samples::default();
+        s.push(30_000);
+        s.push(40_000);
+        assert_eq!(s.summary().mean_ns, 35_000.0);
+        assert_eq!(s.take_window().mean_ns, 35_000.0);
+        s.push(1);
+        assert_eq!(s.take_window().mean_ns, 1.0, "the window's sum starts over");
+    }
+
     #[test]
     fn percentiles() {
         let mut s = Samples::default();
@@ -137,10 +160,10 @@ mod tests {
         }
         let m = s.summary();
         assert_eq!(m.count, 100);
+        assert_eq!(m.mean_ns, 50_500.0);
         assert!(near(m.p50_ns, 50_000), "{}", m.p50_ns);
         assert!(near(m.p99_ns, 99_000), "{}", m.p99_ns);
         assert_eq!(m.max_ns, 100_000);
-        assert!((m.mean_ns - 50_500.0).abs() < 50.0, "{}", m.mean_ns);
         let w = s.take_window();
         assert_eq!((w.count, w.max_ns), (100, 100_000));
         assert_eq!(s.take_window().count, 0);
