@@ -22,9 +22,11 @@ use std::time::Instant;
 use exo_predict::gait::GaitConfig;
 use exo_predict::model::Model;
 use exo_shared::dataset::{Dataset, Trial, read_dataset};
-use exo_train::data::{self, Data, Split};
-use exo_train::eval::unit_to_newton;
-use exo_train::train::TrainConfig;
+use exo_train::config::TrainConfig;
+use exo_train::data::{self, Split};
+use exo_train::progress::Progress;
+use exo_train::trials::Data;
+use exo_train::trials::unit_to_newton;
 use exo_train::{Outcome, train_and_save};
 
 use crate::metrics::{
@@ -310,7 +312,7 @@ fn train_configs(opts: &Options) -> (TrainConfig, TrainConfig) {
         load_norm: false,
         toe_off_weight: 0.0,
         augment: exo_train::robust::Augment::none(),
-        val_mode: exo_train::train::ValMode::Trials,
+        val_mode: exo_train::config::ValMode::Trials,
         ..TrainConfig::default()
     };
     let (mut sweep, mut subject) = if opts.quick {
@@ -405,6 +407,7 @@ fn sweep(
         cfg.stride,
         opts.jobs
     );
+    let bar = Progress::jobs("sweep", points.len());
     let results = parallel(points.len(), opts.jobs, |i| {
         let (n, s) = points[i];
         let c = TrainConfig {
@@ -453,18 +456,22 @@ fn sweep(
             best_epoch: o.best_epoch,
             train_secs: o.train_secs,
         };
-        tracing::info!(
-            "[{label}] test MAE {:.1} N ({}), best epoch {}/{}, {:.0} s",
-            p.mae_n,
-            p.mae_pct_bw
-                .map(|v| format!("{v:.2} % BW"))
-                .unwrap_or_else(|| "no body mass".into()),
-            p.best_epoch,
-            p.epochs_run,
-            t0.elapsed().as_secs_f64()
-        );
+        bar.suspend(|| {
+            tracing::info!(
+                "[{label}] test MAE {:.1} N ({}), best epoch {}/{}, {:.0} s",
+                p.mae_n,
+                p.mae_pct_bw
+                    .map(|v| format!("{v:.2} % BW"))
+                    .unwrap_or_else(|| "no body mass".into()),
+                p.best_epoch,
+                p.epochs_run,
+                t0.elapsed().as_secs_f64()
+            )
+        });
+        bar.job_done(&label);
         Ok(p)
     })?;
+    bar.finish();
     let find = |n: usize, s: usize| results.iter().find(|p| p.n == n && p.s == s).cloned();
     let result = SweepResult {
         n_curve: opts
@@ -496,6 +503,7 @@ fn per_subject(
         cfg.epochs,
         cfg.stride
     );
+    let bar = Progress::jobs("per-subject models", subjects.len());
     let done = parallel(subjects.len(), opts.jobs, |i| {
         let id = &subjects[i];
         let mass = ld.mass.get(id).copied().flatten();
@@ -530,14 +538,17 @@ fn per_subject(
             })?;
             runs.push(ld.run(&model, ti, &gait)?);
         }
-        tracing::info!(
-            "[{id}] test MAE {:.1} N over {}, best epoch {}/{}, {:.0} s",
-            o.metrics.mae_n,
-            o.metrics.trials.join(" + "),
-            o.best_epoch,
-            o.epochs_run,
-            o.train_secs
-        );
+        bar.suspend(|| {
+            tracing::info!(
+                "[{id}] test MAE {:.1} N over {}, best epoch {}/{}, {:.0} s",
+                o.metrics.mae_n,
+                o.metrics.trials.join(" + "),
+                o.best_epoch,
+                o.epochs_run,
+                o.train_secs
+            )
+        });
+        bar.job_done(id);
         let info = ModelInfo {
             label: id.clone(),
             model_id: format!("{:016x}", o.model_id),
@@ -551,6 +562,7 @@ fn per_subject(
         };
         Ok((info, runs, o.notes))
     })?;
+    bar.finish();
     let mut infos = Vec::new();
     let mut runs = Vec::new();
     for (i, r, n) in done {

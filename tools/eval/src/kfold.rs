@@ -38,9 +38,10 @@ use exo_predict::gait::{GaitConfig, heel_strike_event};
 use exo_predict::model::Model;
 use exo_shared::dataset::read_dataset;
 use exo_shared::payload::FEET;
+use exo_train::config::TrainConfig;
 use exo_train::data::Split;
 use exo_train::eval::match_events;
-use exo_train::train::TrainConfig;
+use exo_train::progress::Progress;
 use exo_train::train_and_save;
 use serde::Serialize;
 
@@ -387,6 +388,7 @@ pub fn run(opts: &KfoldOptions) -> Result<KfoldReport, EvalError> {
         opts.train.stride,
         opts.jobs
     );
+    let bar = Progress::jobs(&format!("k-fold over {}", opts.over.name()), plans.len());
     let done = parallel(plans.len(), opts.jobs, |i| {
         let p = &plans[i];
         let mass = ld.mass.get(&p.subject).copied().flatten();
@@ -427,18 +429,21 @@ pub fn run(opts: &KfoldOptions) -> Result<KfoldReport, EvalError> {
         }
         let refs: Vec<&TrialRun> = runs.iter().collect();
         let scores = score(&refs);
-        tracing::info!(
-            "[{}] MAE {:.1} N (walking {}), best epoch {}/{}, {:.0} s",
-            p.label,
-            scores.mae_n,
-            scores
-                .mae_walking_n
-                .map(|v| format!("{v:.1} N"))
-                .unwrap_or_else(|| "–".into()),
-            o.best_epoch,
-            o.epochs_run,
-            o.train_secs
-        );
+        bar.suspend(|| {
+            tracing::info!(
+                "[{}] MAE {:.1} N (walking {}), best epoch {}/{}, {:.0} s",
+                p.label,
+                scores.mae_n,
+                scores
+                    .mae_walking_n
+                    .map(|v| format!("{v:.1} N"))
+                    .unwrap_or_else(|| "–".into()),
+                o.best_epoch,
+                o.epochs_run,
+                o.train_secs
+            )
+        });
+        bar.job_done(&p.label);
         let training = &model.meta().training;
         let train_trials = training
             .get("train_trials")
@@ -462,6 +467,7 @@ pub fn run(opts: &KfoldOptions) -> Result<KfoldReport, EvalError> {
         };
         Ok((fold, runs, o.notes))
     })?;
+    bar.finish();
     let mut folds = Vec::new();
     let mut runs = Vec::new();
     for (f, r, n) in done {

@@ -45,7 +45,7 @@ pub enum EvalError {
     #[error("dataset {path}: {error}")]
     Data {
         path: PathBuf,
-        error: Box<exo_train::data::DataError>,
+        error: Box<exo_train::trials::DataError>,
     },
     #[error("{0}")]
     Model(Box<exo_predict::model::ModelError>),

@@ -215,7 +215,7 @@ fn kfold_main(a: KfoldArgs) -> anyhow::Result<()> {
         Some(p) => read_gait(p)?,
         None => GaitConfig::default(),
     };
-    let mut train = exo_train::train::TrainConfig {
+    let mut train = exo_train::config::TrainConfig {
         seed: a.seed,
         ..Default::default()
     };

@@ -5,7 +5,7 @@
 use std::collections::BTreeMap;
 
 use exo_predict::gait::GaitConfig;
-use exo_train::train::TrainConfig;
+use exo_train::config::TrainConfig;
 use serde::Serialize;
 
 use crate::paper;

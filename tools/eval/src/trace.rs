@@ -8,7 +8,7 @@ use exo_predict::gait::{GaitConfig, GaitTracker};
 use exo_predict::model::Model;
 use exo_predict::step::PredictionStep;
 use exo_shared::payload::{FEET, MAX_CELLS};
-use exo_train::data::{Data, TrialData};
+use exo_train::trials::{Data, TrialData};
 
 use crate::EvalError;
 

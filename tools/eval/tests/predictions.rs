@@ -15,8 +15,9 @@ use exo_predict::model::Model;
 use exo_predict::step::PredictionStep;
 use exo_shared::dataset::read_dataset;
 use exo_shared::payload::{FEET, event, phase};
-use exo_train::data::{Data, Split};
-use exo_train::train::TrainConfig;
+use exo_train::config::TrainConfig;
+use exo_train::data::Split;
+use exo_train::trials::Data;
 
 /// A model trained for one epoch on `train` (exo-train's defaults otherwise: aligned inputs,
 /// load-relative targets), tested on `test`.

@@ -8,135 +8,14 @@ use std::collections::BTreeSet;
 use std::fmt;
 
 use exo_predict::align::{self, Rotation};
-use exo_predict::model::{Fnv1a, ModelMeta};
-use exo_shared::dataset::Dataset;
-use exo_shared::payload::{FEET, IMU_CHANNELS, MAX_CELLS};
+use exo_predict::model::Fnv1a;
+use exo_shared::payload::IMU_CHANNELS;
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 
+use crate::config::{TrainConfig, ValMode};
 use crate::robust::{self, Augment};
-use crate::train::{TrainConfig, ValMode};
-
-/// A dataset that cannot be used for training.
-#[derive(Debug, thiserror::Error)]
-pub enum DataError {
-    #[error("{subject}/{trial}: {detail}")]
-    Trial {
-        subject: String,
-        trial: String,
-        detail: String,
-    },
-    #[error("{0}")]
-    Split(String),
-}
-
-/// One trial, flattened: `x[t * inputs + i]` raw inputs, `y[t * outputs + k]` measured force.
-#[derive(Debug, Clone)]
-pub struct TrialData {
-    pub subject: String,
-    pub trial: String,
-    /// Listed in the subject's `random_trials`.
-    pub random: bool,
-    pub len: usize,
-    pub x: Vec<f32>,
-    pub y: Vec<f32>,
-}
-
-impl TrialData {
-    pub fn label(&self) -> String {
-        format!("{}/{}", self.subject, self.trial)
-    }
-}
-
-/// All trials of a dataset with a common channel layout.
-#[derive(Debug, Clone)]
-pub struct Data {
-    pub sites: Vec<String>,
-    pub force_mask: u32,
-    pub inputs: Vec<String>,
-    pub outputs: Vec<String>,
-    pub force_unit: String,
-    pub trials: Vec<TrialData>,
-    /// Subject ids in order.
-    pub subjects: Vec<String>,
-}
-
-impl Data {
-    pub fn from_dataset(ds: &Dataset) -> Result<Data, DataError> {
-        let first = ds
-            .subjects
-            .iter()
-            .flat_map(|s| s.trials.iter().map(move |t| (s, t)))
-            .next()
-            .ok_or_else(|| DataError::Split(format!("{}: no trials", ds.root.display())))?;
-        let sites = first.1.sites.clone();
-        let force_mask = first.1.force_mask;
-        if force_mask == 0 {
-            return Err(DataError::Trial {
-                subject: first.0.id.clone(),
-                trial: first.1.name.clone(),
-                detail: "no force columns: training needs measured plantar force".into(),
-            });
-        }
-        let cells: Vec<(usize, usize)> = (0..FEET)
-            .flat_map(|f| (0..MAX_CELLS).map(move |s| (f, s)))
-            .filter(|(f, s)| force_mask & (1 << (f * MAX_CELLS + s)) != 0)
-            .collect();
-        let n_in = sites.len() * IMU_CHANNELS;
-        let mut trials = Vec::new();
-        for subj in &ds.subjects {
-            for t in &subj.trials {
-                if t.force_mask != force_mask {
-                    return Err(DataError::Trial {
-                        subject: subj.id.clone(),
-                        trial: t.name.clone(),
-                        detail: format!(
-                            "force columns {:?} differ from {:?} in {}/{}: every trial must have the same cells",
-                            ModelMeta::output_names(t.force_mask),
-                            ModelMeta::output_names(force_mask),
-                            first.0.id,
-                            first.1.name
-                        ),
-                    });
-                }
-                let mut x = Vec::with_capacity(t.len() * n_in);
-                let mut y = Vec::with_capacity(t.len() * cells.len());
-                for r in 0..t.len() {
-                    for site in &t.imu[r][..sites.len()] {
-                        x.extend_from_slice(site);
-                    }
-                    for &(f, s) in &cells {
-                        y.push(t.force[r][f][s]);
-                    }
-                }
-                trials.push(TrialData {
-                    subject: subj.id.clone(),
-                    trial: t.name.clone(),
-                    random: subj.meta.random_trials.contains(&t.name),
-                    len: t.len(),
-                    x,
-                    y,
-                });
-            }
-        }
-        Ok(Data {
-            inputs: ModelMeta::input_names(&sites),
-            outputs: ModelMeta::output_names(force_mask),
-            sites,
-            force_mask,
-            force_unit: ds.meta.force_unit.clone(),
-            subjects: ds.subjects.iter().map(|s| s.id.clone()).collect(),
-            trials,
-        })
-    }
-
-    pub fn n_inputs(&self) -> usize {
-        self.inputs.len()
-    }
-    pub fn n_outputs(&self) -> usize {
-        self.outputs.len()
-    }
-}
+use crate::trials::{Data, DataError, unit_to_newton};
 
 /// How trials are divided into training and test.
 #[derive(Debug, Clone, PartialEq)]
@@ -435,7 +314,7 @@ impl Prepared {
     pub fn new(data: &Data, parts: &Parts, cfg: &TrainConfig) -> Prepared {
         let (n, s, stride) = (cfg.n, cfg.s, cfg.stride);
         let (ni, no) = (data.n_inputs(), data.n_outputs());
-        let unit = crate::eval::unit_to_newton(&data.force_unit).unwrap_or(1.0);
+        let unit = unit_to_newton(&data.force_unit).unwrap_or(1.0);
         let used: BTreeSet<usize> = parts.train.iter().chain(&parts.val).copied().collect();
         let mut notes = Vec::new();
         let mut rotations = vec![Vec::new(); data.trials.len()];
@@ -631,7 +510,10 @@ impl Prepared {
 
 #[cfg(test)]
 mod tests {
+    use exo_predict::model::ModelMeta;
+
     use super::*;
+    use crate::trials::TrialData;
 
     #[test]
     fn window_ends_respect_n_s_and_stride() {

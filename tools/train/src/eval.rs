@@ -9,7 +9,7 @@ use exo_predict::step::PredictionStep;
 use exo_shared::payload::{FEET, MAX_CELLS, event};
 use serde::Serialize;
 
-use crate::data::{Data, TrialData};
+use crate::trials::{Data, TrialData, unit_to_newton};
 
 /// Swing onsets further apart than this are not matched, frames (0.3 s).
 pub const MATCH_FRAMES: i64 = 30;
@@ -91,16 +91,6 @@ pub struct Metrics {
     pub heel_strike: Timing,
     /// Test trials.
     pub trials: Vec<String>,
-}
-
-/// Force unit → N.
-pub fn unit_to_newton(unit: &str) -> Option<f32> {
-    match unit {
-        "N" => Some(1.0),
-        "kgf" => Some(9.80665),
-        "lbf" => Some(4.448_222),
-        _ => None,
-    }
 }
 
 /// Events of one kind of a foot as target frame indices.

@@ -1,20 +1,27 @@
 //! `exo-train`: trains the paper's plantar-force network (LSTM + fully connected) with candle on
 //! the CPU and writes the model file `exo-predict` loads.
 //!
+//! * [`trials`]: the trials of a dataset as flat arrays with one channel layout (the layer the
+//!   others build on);
+//! * [`config`]: the hyper-parameters;
 //! * [`data`]: dataset → windows (n frames every `stride`, target `s` frames after the last),
 //!   the paper / pooled / leave-subjects-out splits, normalisation fitted on the training part,
 //!   the training-data fingerprint;
 //! * [`net`]: the candle network with PyTorch's variable names;
 //! * [`train`]: AdamW on MSE of normalised targets, seeded shuffling and initialisation, early
 //!   stopping on validation trials;
+//! * [`progress`]: the epoch and job bars (`indicatif`), plain lines off a terminal;
 //! * [`eval`]: test metrics computed with the deployed `Predictor` and `GaitTracker` (MAE in N
 //!   overall, per cell and per subject; swing-onset and heel-strike timing versus measured).
 
+pub mod config;
 pub mod data;
 pub mod eval;
 pub mod net;
+pub mod progress;
 pub mod robust;
 pub mod train;
+pub mod trials;
 
 use std::path::{Path, PathBuf};
 
@@ -25,9 +32,11 @@ use exo_predict::model::{
     AlignMeta, FORMAT_VERSION, InputNorm, LoadMeta, Model, ModelMeta, OutputScale, fingerprint_hex,
 };
 
-use crate::data::{Data, Prepared, Split};
+use crate::config::{TrainConfig, ValMode};
+use crate::data::{Prepared, Split};
 use crate::eval::Metrics;
-use crate::train::{Epoch, TrainConfig, ValMode};
+use crate::train::Epoch;
+use crate::trials::Data;
 
 /// The result of one training run.
 pub struct Outcome {
@@ -66,7 +75,7 @@ pub fn train_and_save(
         (0.0..0.9).contains(&cfg.val_fraction),
         "--val-fraction must be in [0, 0.9)"
     );
-    let unit = eval::unit_to_newton(&data.force_unit);
+    let unit = trials::unit_to_newton(&data.force_unit);
     anyhow::ensure!(
         unit.is_some(),
         "dataset.toml force_unit {:?}: expected N, kgf or lbf",

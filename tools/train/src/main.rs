@@ -7,9 +7,11 @@ use std::time::Instant;
 use anyhow::Context;
 use clap::{Parser, ValueEnum};
 use exo_predict::gait::GaitConfig;
-use exo_train::data::{Data, Split};
+use exo_train::config::{TrainConfig, ValMode};
+use exo_train::data::Split;
+use exo_train::progress::Progress;
 use exo_train::robust::Augment;
-use exo_train::train::{TrainConfig, ValMode};
+use exo_train::trials::Data;
 use exo_train::{Outcome, subject_out, train_and_save};
 
 #[derive(Debug, Clone, Copy, PartialEq, ValueEnum)]
@@ -216,18 +218,12 @@ fn main() -> anyhow::Result<()> {
     };
     let mut outcomes: Vec<Outcome> = Vec::new();
     for (split, out) in &jobs {
-        let epochs = cfg.epochs;
+        let progress = Progress::epochs(&split.to_string(), cfg.epochs);
         let o = train_and_save(&data, split, &cfg, &gait, out, |e, best| {
-            eprintln!(
-                "[{split}] epoch {:>3}/{epochs}  train mse {:.4}  val mse {:.4}{}  ({:.1} s)",
-                e.epoch,
-                e.train_mse,
-                e.val_mse,
-                if best { " *" } else { "" },
-                e.secs
-            );
+            progress.epoch(e, best)
         })
         .with_context(|| format!("training split {split}"))?;
+        progress.finish();
         for n in &o.notes {
             tracing::warn!("{n}");
         }

@@ -17,7 +17,7 @@ use exo_shared::payload::IMU_CHANNELS;
 use rand::Rng;
 use serde::Serialize;
 
-use crate::data::{Data, TrialData};
+use crate::trials::{Data, TrialData};
 
 /// Toe force above this arms a toe-off, N (the evaluation's definition).
 pub const TOE_ARM_N: f32 = 100.0;

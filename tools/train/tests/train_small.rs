@@ -8,9 +8,10 @@ mod common;
 use exo_predict::gait::GaitConfig;
 use exo_predict::model::ModelFile;
 use exo_shared::dataset::read_dataset;
-use exo_train::data::{Data, Split};
-use exo_train::train::TrainConfig;
+use exo_train::config::TrainConfig;
+use exo_train::data::Split;
 use exo_train::train_and_save;
+use exo_train::trials::Data;
 
 fn cfg() -> TrainConfig {
     TrainConfig {
