@@ -510,294 +510,23 @@ impl Model {
         Ok(m)
     }
 
+    /// Checks a model's weights and metadata, section by section (weights, header, inputs,
+    /// outputs, output scale, records, wearer load, IMU alignment), and builds the runnable
+    /// model. The first problem found is the error.
     fn validate(meta: ModelMeta, lstm: LstmWeights, fc: Vec<Dense>) -> Result<Model, ModelProblem> {
-        // weights: shapes (for in-memory models) and finiteness
-        let h = lstm.hidden;
-        let shape_err = |name: &str, expected: String, found: Vec<usize>| ModelProblem::Shape {
-            name: name.into(),
-            expected,
-            found,
-        };
-        if h == 0 || lstm.input == 0 || h > MAX_HIDDEN {
-            return Err(shape_err(
-                W_IH,
-                format!("[4H, I] with 0 < H <= {MAX_HIDDEN}, I > 0"),
-                vec![4 * h, lstm.input],
-            ));
-        }
-        for (name, v, want) in [
-            (W_IH, &lstm.w_ih, 4 * h * lstm.input),
-            (W_HH, &lstm.w_hh, 4 * h * h),
-            (B_IH, &lstm.b_ih, 4 * h),
-            (B_HH, &lstm.b_hh, 4 * h),
-        ] {
-            if v.len() != want {
-                return Err(shape_err(name, format!("{want} elements"), vec![v.len()]));
-            }
-            check_finite(name, v)?;
-        }
-        if fc.is_empty() {
-            return Err(ModelProblem::MissingTensor {
-                name: "fc.0.weight".into(),
-                hint: " (at least one fully connected layer is needed)".into(),
-            });
-        }
-        let mut prev = h;
-        for (j, d) in fc.iter().enumerate() {
-            let wn = format!("fc.{}.weight", 2 * j);
-            let bn = format!("fc.{}.bias", 2 * j);
-            if d.inputs != prev || d.outputs == 0 || d.weight.len() != d.inputs * d.outputs {
-                return Err(shape_err(
-                    &wn,
-                    format!("[out, {prev}]"),
-                    vec![d.outputs, d.inputs],
-                ));
-            }
-            if d.bias.len() != d.outputs {
-                return Err(shape_err(
-                    &bn,
-                    format!("[{}]", d.outputs),
-                    vec![d.bias.len()],
-                ));
-            }
-            check_finite(&wn, &d.weight)?;
-            check_finite(&bn, &d.bias)?;
-            prev = d.outputs;
-        }
-        let n_out = prev;
-
-        // metadata
-        if !(OLDEST_FORMAT_VERSION..=FORMAT_VERSION).contains(&meta.format) {
-            return Err(meta_err(
-                "format",
-                format!(
-                    "version {} is not supported (this build reads {OLDEST_FORMAT_VERSION} to {FORMAT_VERSION})",
-                    meta.format
-                ),
-            ));
-        }
-        if meta.format < 2 && (meta.align.is_some() || meta.load.is_some()) {
-            return Err(meta_err(
-                if meta.align.is_some() {
-                    "align"
-                } else {
-                    "load"
-                },
-                format!("needs format 2 or later, the file says {}", meta.format),
-            ));
-        }
-        if meta.n == 0 || meta.n > MAX_WINDOW {
-            return Err(meta_err(
-                "n",
-                format!("{} frames, expected 1..={MAX_WINDOW}", meta.n),
-            ));
-        }
-        if meta.s > MAX_WINDOW {
-            return Err(meta_err(
-                "s",
-                format!("{} frames, expected 0..={MAX_WINDOW}", meta.s),
-            ));
-        }
-        if !(meta.frame_rate_hz.is_finite() && meta.frame_rate_hz > 0.0) {
-            return Err(meta_err(
-                "frame_rate_hz",
-                format!("{}, expected > 0", meta.frame_rate_hz),
-            ));
-        }
-        if meta.inputs.len() != lstm.input {
-            return Err(meta_err(
-                "inputs",
-                format!(
-                    "{} channel names, but {W_IH} takes I = {} inputs",
-                    meta.inputs.len(),
-                    lstm.input
-                ),
-            ));
-        }
-        let sites = parse_sites(&meta.inputs)?;
-        if meta.input_norm.mean.len() != lstm.input {
-            return Err(meta_err(
-                "input_norm.mean",
-                format!(
-                    "{} values, expected {} (one per input)",
-                    meta.input_norm.mean.len(),
-                    lstm.input
-                ),
-            ));
-        }
-        if meta.input_norm.std.len() != lstm.input {
-            return Err(meta_err(
-                "input_norm.std",
-                format!(
-                    "{} values, expected {} (one per input)",
-                    meta.input_norm.std.len(),
-                    lstm.input
-                ),
-            ));
-        }
-        for (i, (&m, &s)) in meta
-            .input_norm
-            .mean
-            .iter()
-            .zip(&meta.input_norm.std)
-            .enumerate()
-        {
-            if !m.is_finite() {
-                return Err(meta_err(
-                    format!("input_norm.mean[{i}]"),
-                    format!("{m}, expected a finite number"),
-                ));
-            }
-            if !(s.is_finite() && s > 0.0) {
-                return Err(meta_err(
-                    format!("input_norm.std[{i}]"),
-                    format!("{s}, expected a finite number > 0"),
-                ));
-            }
-        }
-        if meta.outputs.len() != n_out {
-            return Err(meta_err(
-                "outputs",
-                format!(
-                    "{} cell names, but the last layer fc.{}.weight has {n_out} rows",
-                    meta.outputs.len(),
-                    2 * (fc.len() - 1)
-                ),
-            ));
-        }
-        let mut cells = Vec::with_capacity(n_out);
-        let mut mask = 0u32;
-        for (i, name) in meta.outputs.iter().enumerate() {
-            let (foot, slot) = parse_cell_name(name).ok_or_else(|| {
-                meta_err(
-                    format!("outputs[{i}]"),
-                    format!("{name:?}, expected <left|right>_<heel|mid|toe|aux>"),
-                )
-            })?;
-            let bit = 1 << (foot * MAX_CELLS + slot);
-            if mask & bit != 0 {
-                return Err(meta_err(
-                    format!("outputs[{i}]"),
-                    format!("{name:?} appears twice"),
-                ));
-            }
-            mask |= bit;
-            cells.push((foot, slot));
-        }
-        for foot in 0..FEET {
-            let foot_bits = ((1u32 << MAX_CELLS) - 1) << (foot * MAX_CELLS);
-            if mask & foot_bits != 0 && mask & (1 << (foot * MAX_CELLS + cell::TOE)) == 0 {
-                return Err(meta_err(
-                    "outputs",
-                    format!(
-                        "the {} foot has cells but no {}_toe: a foot's cells must include the toe",
-                        side::NAMES[foot],
-                        side::NAMES[foot]
-                    ),
-                ));
-            }
-        }
-        let unit_factor = match meta.force_unit.as_str() {
-            "N" => 1.0f32,
-            "kgf" => 9.80665,
-            "lbf" => 4.448_222,
-            other => {
-                return Err(meta_err(
-                    "force_unit",
-                    format!("{other:?}, expected \"N\", \"kgf\" or \"lbf\""),
-                ));
-            }
-        };
-        let (offset, gain) = meta.output_scale.offset_gain();
-        let (lo, lg) = meta.output_scale.len_pair();
-        let field = match meta.output_scale {
-            OutputScale::MeanStd { .. } => ("output_scale.mean", "output_scale.std"),
-            OutputScale::Scale { .. } => ("output_scale.scale", "output_scale.scale"),
-        };
-        if lo != n_out {
-            return Err(meta_err(
-                field.0,
-                format!("{lo} values, expected {n_out} (one per output)"),
-            ));
-        }
-        if lg != n_out {
-            return Err(meta_err(
-                field.1,
-                format!("{lg} values, expected {n_out} (one per output)"),
-            ));
-        }
-        for i in 0..n_out {
-            if !offset[i].is_finite() {
-                return Err(meta_err(
-                    format!("{}[{i}]", field.0),
-                    format!("{}, expected a finite number", offset[i]),
-                ));
-            }
-            if !(gain[i].is_finite() && gain[i] != 0.0) {
-                return Err(meta_err(
-                    format!("{}[{i}]", field.1),
-                    format!("{}, expected a finite non-zero number", gain[i]),
-                ));
-            }
-        }
-        if meta.fingerprint().is_none() {
-            return Err(meta_err(
-                "data_fingerprint",
-                format!(
-                    "{:?}, expected a u64 as up to 16 hex digits",
-                    meta.data_fingerprint
-                ),
-            ));
-        }
-        for (field, v) in [("training", &meta.training), ("metrics", &meta.metrics)] {
-            if !v.is_object() {
-                return Err(meta_err(field, "expected a JSON object"));
-            }
-        }
-        let mut load_factor = 1.0f32;
-        if let Some(l) = &meta.load {
-            for (field, v) in [
-                ("load.reference_n", l.reference_n),
-                ("load.wearer_n", l.wearer_n),
-            ] {
-                if !(v.is_finite() && v > 0.0) {
-                    return Err(meta_err(
-                        field,
-                        format!("{v}, expected a finite number > 0"),
-                    ));
-                }
-            }
-            load_factor = l.wearer_n / l.reference_n;
-        }
+        let n_out = check_weights(&lstm, &fc)?;
+        check_header(&meta)?;
+        let sites = check_inputs(&meta, lstm.input)?;
+        let cells = check_outputs(&meta, n_out, fc.len())?;
+        let (unit_factor, offset, gain) = output_scale(&meta, n_out)?;
+        check_records(&meta)?;
+        let load_factor = load_factor(&meta)?;
         let out_offset = offset
             .iter()
             .map(|o| o * unit_factor * load_factor)
             .collect();
         let out_gain = gain.iter().map(|g| g * unit_factor * load_factor).collect();
-        let (run_meta, run_lstm) = match &meta.align {
-            None => (meta.clone(), lstm.clone()),
-            Some(a) => {
-                if a.rotations.len() != sites.len() {
-                    return Err(meta_err(
-                        "align.rotations",
-                        format!(
-                            "{} rotations, expected {} (one per IMU site)",
-                            a.rotations.len(),
-                            sites.len()
-                        ),
-                    ));
-                }
-                for (i, r) in a.rotations.iter().enumerate() {
-                    if !crate::align::is_rotation(r, 1e-3) {
-                        return Err(meta_err(
-                            format!("align.rotations[{i}]"),
-                            format!("{r:?} is not a rotation matrix (orthonormal, determinant +1)"),
-                        ));
-                    }
-                }
-                fold_rotation(&meta, &lstm, &a.rotations)
-            }
-        };
+        let (run_meta, run_lstm) = run_form(&meta, &lstm, &sites)?;
         Ok(Model {
             file_meta: meta,
             file_lstm: lstm,
@@ -1136,6 +865,334 @@ fn describe_format_error(bytes: &[u8], e: &safetensors::SafeTensorError) -> Stri
         }
         other => format!("{other:?} (header bytes 8..{stop}, file {len} bytes)"),
     }
+}
+
+/// The weights: shapes (for in-memory models) and finiteness; the number of outputs.
+fn check_weights(lstm: &LstmWeights, fc: &[Dense]) -> Result<usize, ModelProblem> {
+    let h = lstm.hidden;
+    let shape_err = |name: &str, expected: String, found: Vec<usize>| ModelProblem::Shape {
+        name: name.into(),
+        expected,
+        found,
+    };
+    if h == 0 || lstm.input == 0 || h > MAX_HIDDEN {
+        return Err(shape_err(
+            W_IH,
+            format!("[4H, I] with 0 < H <= {MAX_HIDDEN}, I > 0"),
+            vec![4 * h, lstm.input],
+        ));
+    }
+    for (name, v, want) in [
+        (W_IH, &lstm.w_ih, 4 * h * lstm.input),
+        (W_HH, &lstm.w_hh, 4 * h * h),
+        (B_IH, &lstm.b_ih, 4 * h),
+        (B_HH, &lstm.b_hh, 4 * h),
+    ] {
+        if v.len() != want {
+            return Err(shape_err(name, format!("{want} elements"), vec![v.len()]));
+        }
+        check_finite(name, v)?;
+    }
+    if fc.is_empty() {
+        return Err(ModelProblem::MissingTensor {
+            name: "fc.0.weight".into(),
+            hint: " (at least one fully connected layer is needed)".into(),
+        });
+    }
+    let mut prev = h;
+    for (j, d) in fc.iter().enumerate() {
+        let wn = format!("fc.{}.weight", 2 * j);
+        let bn = format!("fc.{}.bias", 2 * j);
+        if d.inputs != prev || d.outputs == 0 || d.weight.len() != d.inputs * d.outputs {
+            return Err(shape_err(
+                &wn,
+                format!("[out, {prev}]"),
+                vec![d.outputs, d.inputs],
+            ));
+        }
+        if d.bias.len() != d.outputs {
+            return Err(shape_err(
+                &bn,
+                format!("[{}]", d.outputs),
+                vec![d.bias.len()],
+            ));
+        }
+        check_finite(&wn, &d.weight)?;
+        check_finite(&bn, &d.bias)?;
+        prev = d.outputs;
+    }
+    Ok(prev)
+}
+
+/// The format version, the window (n, s) and the frame rate.
+fn check_header(meta: &ModelMeta) -> Result<(), ModelProblem> {
+    if !(OLDEST_FORMAT_VERSION..=FORMAT_VERSION).contains(&meta.format) {
+        return Err(meta_err(
+            "format",
+            format!(
+                "version {} is not supported (this build reads {OLDEST_FORMAT_VERSION} to {FORMAT_VERSION})",
+                meta.format
+            ),
+        ));
+    }
+    if meta.format < 2 && (meta.align.is_some() || meta.load.is_some()) {
+        return Err(meta_err(
+            if meta.align.is_some() {
+                "align"
+            } else {
+                "load"
+            },
+            format!("needs format 2 or later, the file says {}", meta.format),
+        ));
+    }
+    if meta.n == 0 || meta.n > MAX_WINDOW {
+        return Err(meta_err(
+            "n",
+            format!("{} frames, expected 1..={MAX_WINDOW}", meta.n),
+        ));
+    }
+    if meta.s > MAX_WINDOW {
+        return Err(meta_err(
+            "s",
+            format!("{} frames, expected 0..={MAX_WINDOW}", meta.s),
+        ));
+    }
+    if !(meta.frame_rate_hz.is_finite() && meta.frame_rate_hz > 0.0) {
+        return Err(meta_err(
+            "frame_rate_hz",
+            format!("{}, expected > 0", meta.frame_rate_hz),
+        ));
+    }
+    Ok(())
+}
+
+/// The input channels (one per LSTM input, named by IMU site) and their normalisation; the
+/// sites.
+fn check_inputs(meta: &ModelMeta, inputs: usize) -> Result<Vec<String>, ModelProblem> {
+    if meta.inputs.len() != inputs {
+        return Err(meta_err(
+            "inputs",
+            format!(
+                "{} channel names, but {W_IH} takes I = {} inputs",
+                meta.inputs.len(),
+                inputs
+            ),
+        ));
+    }
+    let sites = parse_sites(&meta.inputs)?;
+    if meta.input_norm.mean.len() != inputs {
+        return Err(meta_err(
+            "input_norm.mean",
+            format!(
+                "{} values, expected {} (one per input)",
+                meta.input_norm.mean.len(),
+                inputs
+            ),
+        ));
+    }
+    if meta.input_norm.std.len() != inputs {
+        return Err(meta_err(
+            "input_norm.std",
+            format!(
+                "{} values, expected {} (one per input)",
+                meta.input_norm.std.len(),
+                inputs
+            ),
+        ));
+    }
+    for (i, (&m, &s)) in meta
+        .input_norm
+        .mean
+        .iter()
+        .zip(&meta.input_norm.std)
+        .enumerate()
+    {
+        if !m.is_finite() {
+            return Err(meta_err(
+                format!("input_norm.mean[{i}]"),
+                format!("{m}, expected a finite number"),
+            ));
+        }
+        if !(s.is_finite() && s > 0.0) {
+            return Err(meta_err(
+                format!("input_norm.std[{i}]"),
+                format!("{s}, expected a finite number > 0"),
+            ));
+        }
+    }
+    Ok(sites)
+}
+
+/// The output cells (one per row of the last layer, each foot with its toe); (foot, slot) of
+/// each.
+fn check_outputs(
+    meta: &ModelMeta,
+    n_out: usize,
+    layers: usize,
+) -> Result<Vec<(usize, usize)>, ModelProblem> {
+    if meta.outputs.len() != n_out {
+        return Err(meta_err(
+            "outputs",
+            format!(
+                "{} cell names, but the last layer fc.{}.weight has {n_out} rows",
+                meta.outputs.len(),
+                2 * (layers - 1)
+            ),
+        ));
+    }
+    let mut cells = Vec::with_capacity(n_out);
+    let mut mask = 0u32;
+    for (i, name) in meta.outputs.iter().enumerate() {
+        let (foot, slot) = parse_cell_name(name).ok_or_else(|| {
+            meta_err(
+                format!("outputs[{i}]"),
+                format!("{name:?}, expected <left|right>_<heel|mid|toe|aux>"),
+            )
+        })?;
+        let bit = 1 << (foot * MAX_CELLS + slot);
+        if mask & bit != 0 {
+            return Err(meta_err(
+                format!("outputs[{i}]"),
+                format!("{name:?} appears twice"),
+            ));
+        }
+        mask |= bit;
+        cells.push((foot, slot));
+    }
+    for foot in 0..FEET {
+        let foot_bits = ((1u32 << MAX_CELLS) - 1) << (foot * MAX_CELLS);
+        if mask & foot_bits != 0 && mask & (1 << (foot * MAX_CELLS + cell::TOE)) == 0 {
+            return Err(meta_err(
+                "outputs",
+                format!(
+                    "the {} foot has cells but no {}_toe: a foot's cells must include the toe",
+                    side::NAMES[foot],
+                    side::NAMES[foot]
+                ),
+            ));
+        }
+    }
+    Ok(cells)
+}
+
+/// The force unit and the output scale: (unit → N, offset, gain).
+fn output_scale(meta: &ModelMeta, n_out: usize) -> Result<(f32, Vec<f32>, Vec<f32>), ModelProblem> {
+    let unit_factor = match meta.force_unit.as_str() {
+        "N" => 1.0f32,
+        "kgf" => 9.80665,
+        "lbf" => 4.448_222,
+        other => {
+            return Err(meta_err(
+                "force_unit",
+                format!("{other:?}, expected \"N\", \"kgf\" or \"lbf\""),
+            ));
+        }
+    };
+    let (offset, gain) = meta.output_scale.offset_gain();
+    let (lo, lg) = meta.output_scale.len_pair();
+    let field = match meta.output_scale {
+        OutputScale::MeanStd { .. } => ("output_scale.mean", "output_scale.std"),
+        OutputScale::Scale { .. } => ("output_scale.scale", "output_scale.scale"),
+    };
+    if lo != n_out {
+        return Err(meta_err(
+            field.0,
+            format!("{lo} values, expected {n_out} (one per output)"),
+        ));
+    }
+    if lg != n_out {
+        return Err(meta_err(
+            field.1,
+            format!("{lg} values, expected {n_out} (one per output)"),
+        ));
+    }
+    for i in 0..n_out {
+        if !offset[i].is_finite() {
+            return Err(meta_err(
+                format!("{}[{i}]", field.0),
+                format!("{}, expected a finite number", offset[i]),
+            ));
+        }
+        if !(gain[i].is_finite() && gain[i] != 0.0) {
+            return Err(meta_err(
+                format!("{}[{i}]", field.1),
+                format!("{}, expected a finite non-zero number", gain[i]),
+            ));
+        }
+    }
+    Ok((unit_factor, offset, gain))
+}
+
+/// The training-data fingerprint and the `training` / `metrics` records.
+fn check_records(meta: &ModelMeta) -> Result<(), ModelProblem> {
+    if meta.fingerprint().is_none() {
+        return Err(meta_err(
+            "data_fingerprint",
+            format!(
+                "{:?}, expected a u64 as up to 16 hex digits",
+                meta.data_fingerprint
+            ),
+        ));
+    }
+    for (field, v) in [("training", &meta.training), ("metrics", &meta.metrics)] {
+        if !v.is_object() {
+            return Err(meta_err(field, "expected a JSON object"));
+        }
+    }
+    Ok(())
+}
+
+/// The wearer's load relative to the training data's (1 without a `load` section).
+fn load_factor(meta: &ModelMeta) -> Result<f32, ModelProblem> {
+    let mut load_factor = 1.0f32;
+    if let Some(l) = &meta.load {
+        for (field, v) in [
+            ("load.reference_n", l.reference_n),
+            ("load.wearer_n", l.wearer_n),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(meta_err(
+                    field,
+                    format!("{v}, expected a finite number > 0"),
+                ));
+            }
+        }
+        load_factor = l.wearer_n / l.reference_n;
+    }
+    Ok(load_factor)
+}
+
+/// The metadata and LSTM the predictor runs: the file's, with an IMU alignment folded into the
+/// input weights.
+fn run_form(
+    meta: &ModelMeta,
+    lstm: &LstmWeights,
+    sites: &[String],
+) -> Result<(ModelMeta, LstmWeights), ModelProblem> {
+    Ok(match &meta.align {
+        None => (meta.clone(), lstm.clone()),
+        Some(a) => {
+            if a.rotations.len() != sites.len() {
+                return Err(meta_err(
+                    "align.rotations",
+                    format!(
+                        "{} rotations, expected {} (one per IMU site)",
+                        a.rotations.len(),
+                        sites.len()
+                    ),
+                ));
+            }
+            for (i, r) in a.rotations.iter().enumerate() {
+                if !crate::align::is_rotation(r, 1e-3) {
+                    return Err(meta_err(
+                        format!("align.rotations[{i}]"),
+                        format!("{r:?} is not a rotation matrix (orthonormal, determinant +1)"),
+                    ));
+                }
+            }
+            fold_rotation(meta, lstm, &a.rotations)
+        }
+    })
 }
 
 /// Input names must be whole IMU blocks `<site>_acc_x .. <site>_gyr_z` in order.
