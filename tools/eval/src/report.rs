@@ -489,11 +489,26 @@ fn curve_table(md: &mut String, points: &[SweepPoint], n_curve: bool) {
     }
 }
 
-/// `results.md`.
+/// `results.md`, section by section.
 pub fn markdown(r: &Report) -> String {
-    let ev = &r.evaluation;
-    let o = &ev.overall;
     let mut md = String::with_capacity(16 * 1024);
+    for section in [
+        md_header,
+        md_summary,
+        md_per_subject,
+        md_timing,
+        md_switch,
+        md_sweep,
+        md_trace,
+        md_settings,
+    ] {
+        section(&mut md, r);
+    }
+    md
+}
+
+/// The title, who wrote it, the dataset and which models (c)–(e) use.
+fn md_header(md: &mut String, r: &Report) {
     let _ = writeln!(
         md,
         "# {} on `{}`\n",
@@ -557,7 +572,12 @@ pub fn markdown(r: &Report) -> String {
          later, missed and spurious events) goes to `kfold-<over>.md`. `exo-eval predict` writes \
          the live predictor's per-frame predictions of every trial as CSV.\n\n",
     );
+}
 
+/// The summary table: ours beside the paper's figures.
+fn md_summary(md: &mut String, r: &Report) {
+    let ev = &r.evaluation;
+    let o = &ev.overall;
     md.push_str(
         "## Summary: ours and the paper's\n\n| quantity | ours | paper |\n|---|---:|---:|\n",
     );
@@ -645,8 +665,12 @@ pub fn markdown(r: &Report) -> String {
         );
     }
     md.push('\n');
+}
 
-    // (c)
+/// (c) The prediction error per subject and per cell.
+fn md_per_subject(md: &mut String, r: &Report) {
+    let ev = &r.evaluation;
+    let o = &ev.overall;
     md.push_str("## (c) Prediction error per subject\n\n");
     md.push_str("| subject | body mass (kg) | test trials | frames | MAE (N) | MAE (% BW) | RMSE (N) | model: best epoch / run |\n|---|---:|---|---:|---:|---:|---:|---:|\n");
     for s in &ev.subjects {
@@ -687,8 +711,12 @@ pub fn markdown(r: &Report) -> String {
         let _ = writeln!(md, "| {c} | {v:.1} |");
     }
     md.push_str("\n![MAE per subject](subject_mae.svg)\n\n");
+}
 
-    // (d)
+/// (d) The assist timing: predicted versus measured swing onsets.
+fn md_timing(md: &mut String, r: &Report) {
+    let ev = &r.evaluation;
+    let o = &ev.overall;
     md.push_str("## (d) Assist timing: predicted versus measured swing onset\n\n");
     let _ = writeln!(
         md,
@@ -734,8 +762,12 @@ pub fn markdown(r: &Report) -> String {
         );
     }
     md.push_str("\n![Timing per subject](subject_timing.svg)\n\n");
+}
 
-    // switch
+/// The switch timing of experiment 2 and the error while assisting (with an `assist_switch` column).
+fn md_switch(md: &mut String, r: &Report) {
+    let ev = &r.evaluation;
+    let o = &ev.overall;
     if let Some(sw) = &o.switch {
         md.push_str("## Switch timing (experiment 2, Fig. 12)\n\n");
         let _ = writeln!(
@@ -823,8 +855,10 @@ pub fn markdown(r: &Report) -> String {
         }
         md.push('\n');
     }
+}
 
-    // (a), (b)
+/// (a), (b) The error against n and against s.
+fn md_sweep(md: &mut String, r: &Report) {
     match &r.sweep {
         Some(sw) => {
             let subjects = r
@@ -839,17 +873,19 @@ pub fn markdown(r: &Report) -> String {
                  (every subject's 8 training trials together, tested on every subject's 2 test trials), the same seed. \
                  The onset column is exo-train's timing metric (all swing onsets, ±0.3 s matching).\n"
             );
-            curve_table(&mut md, &sw.n_curve, true);
+            curve_table(md, &sw.n_curve, true);
             md.push_str(
                 "\n![n-curve](n_curve.svg)\n\n## (b) Error against the horizon s (n = 20)\n\n",
             );
-            curve_table(&mut md, &sw.s_curve, false);
+            curve_table(md, &sw.s_curve, false);
             md.push_str("\n![s-curve](s_curve.svg)\n\n");
         }
         None => md.push_str("## (a), (b) Error against n and s\n\nNot run (add `--sweep`).\n\n"),
     }
+}
 
-    // (e)
+/// (e) The trace of one test trial and the per-frame CSV files.
+fn md_trace(md: &mut String, r: &Report) {
     let _ = writeln!(
         md,
         "## (e) Trace of one test trial (Fig. 7)\n\n`{}` from {:.1} s to {:.1} s: measured (blue, dashed) and predicted (red) force \
@@ -880,8 +916,10 @@ pub fn markdown(r: &Report) -> String {
             }
         );
     }
+}
 
-    // settings
+/// The settings and the notes.
+fn md_settings(md: &mut String, r: &Report) {
     md.push_str("## Settings\n\n");
     if let Some(s) = &r.settings.sweep {
         let t = &s.train;
@@ -962,5 +1000,4 @@ pub fn markdown(r: &Report) -> String {
             let _ = writeln!(md, "- {n}");
         }
     }
-    md
 }
