@@ -335,9 +335,20 @@ impl Report {
         ));
     }
 
-    /// The text report.
+    /// The text report, section by section.
     pub fn text(&self) -> String {
         let mut o = String::new();
+        self.text_header(&mut o);
+        self.text_hop(&mut o);
+        self.text_chain(&mut o);
+        self.text_cpu(&mut o);
+        self.text_table1(&mut o);
+        self.text_targets(&mut o);
+        o
+    }
+
+    /// The machine, the command, the load and a warning when the machine was busy.
+    fn text_header(&self, o: &mut String) {
         let _ = writeln!(o, "exo-bench on {}", self.machine);
         let _ = writeln!(o, "command: {}", self.command);
         let _ = writeln!(
@@ -365,233 +376,247 @@ impl Report {
                 busy.join(", ")
             );
         }
-        if !self.hop.is_empty() {
-            let _ = writeln!(
-                o,
-                "\n== One hop: a 200-byte exo Frame, one-way, CLOCK_MONOTONIC; median over {} runs (per-run p99 range); machine {} idle ==",
-                self.hop_runs,
-                self.hop_machine_idle_percent
-                    .map_or("?".to_string(), |v| format!("{v:.0} %"))
-            );
-            let _ = writeln!(
-                o,
-                "{:<8} {:<10} {:>9} {:>9} {:>9} {:>20} {:>8} {:>6}",
-                "pattern",
-                "transport",
-                "p50 µs",
-                "p99 µs",
-                "max µs",
-                "p99 range µs",
-                "samples",
-                "lost"
-            );
-            for (pattern, p) in &self.hop {
-                for (name, r) in &p.transports {
-                    let [a, b, c] = r.latency.cells();
-                    let range = if r.latency.runs > 0 {
-                        format!(
-                            "{}–{}",
-                            fmt_us(r.latency.p99.min),
-                            fmt_us(r.latency.p99.max)
-                        )
-                    } else {
-                        "-".into()
-                    };
-                    let _ = writeln!(
-                        o,
-                        "{pattern:<8} {name:<10} {a:>9} {b:>9} {c:>9} {range:>20} {:>8} {:>6}",
-                        r.latency.samples, r.lost
-                    );
-                }
+    }
+
+    /// One hop: per pattern and transport, the latency and the ratios.
+    fn text_hop(&self, o: &mut String) {
+        if self.hop.is_empty() {
+            return;
+        }
+        let _ = writeln!(
+            o,
+            "\n== One hop: a 200-byte exo Frame, one-way, CLOCK_MONOTONIC; median over {} runs (per-run p99 range); machine {} idle ==",
+            self.hop_runs,
+            self.hop_machine_idle_percent
+                .map_or("?".to_string(), |v| format!("{v:.0} %"))
+        );
+        let _ = writeln!(
+            o,
+            "{:<8} {:<10} {:>9} {:>9} {:>9} {:>20} {:>8} {:>6}",
+            "pattern", "transport", "p50 µs", "p99 µs", "max µs", "p99 range µs", "samples", "lost"
+        );
+        for (pattern, p) in &self.hop {
+            for (name, r) in &p.transports {
+                let [a, b, c] = r.latency.cells();
+                let range = if r.latency.runs > 0 {
+                    format!(
+                        "{}–{}",
+                        fmt_us(r.latency.p99.min),
+                        fmt_us(r.latency.p99.max)
+                    )
+                } else {
+                    "-".into()
+                };
+                let _ = writeln!(
+                    o,
+                    "{pattern:<8} {name:<10} {a:>9} {b:>9} {c:>9} {range:>20} {:>8} {:>6}",
+                    r.latency.samples, r.lost
+                );
             }
-            for (pattern, p) in &self.hop {
-                let _ = writeln!(o, "  {pattern}: {}", p.describe);
-            }
-            let mut described: Vec<&str> = Vec::new();
-            for p in self.hop.values() {
-                for (name, r) in &p.transports {
-                    if !described.contains(name) {
-                        described.push(name);
-                        let _ = writeln!(o, "  {name}: {}", r.what);
-                    }
-                }
-            }
-            for (pattern, p) in &self.hop {
-                let get = |m: &str| p.transports.get(m).map(|r| r.latency);
-                if let (Some(i), Some(u), Some(c)) = (get("iceoryx2"), get("uds"), get("channel")) {
-                    let _ = writeln!(
-                        o,
-                        "  ratio {pattern}: iceoryx2/uds p50 {} p99 {}; iceoryx2/channel p50 {} p99 {}",
-                        ratio(i.p50.median, u.p50.median),
-                        ratio(i.p99.median, u.p99.median),
-                        ratio(i.p50.median, c.p50.median),
-                        ratio(i.p99.median, c.p99.median),
-                    );
+        }
+        for (pattern, p) in &self.hop {
+            let _ = writeln!(o, "  {pattern}: {}", p.describe);
+        }
+        let mut described: Vec<&str> = Vec::new();
+        for p in self.hop.values() {
+            for (name, r) in &p.transports {
+                if !described.contains(name) {
+                    described.push(name);
+                    let _ = writeln!(o, "  {name}: {}", r.what);
                 }
             }
         }
-        if !self.chain.is_empty() {
-            let _ = writeln!(
-                o,
-                "\n== Software chain at full rate (2 × 1000 Hz IMU + 2 × 200 Hz insoles), model: {}; p50 / p99 / max µs, median over {} runs ==",
-                self.model, self.chain_runs
-            );
-            for name in &self.chain_order {
-                let c = &self.chain[name];
-                let applied: Vec<String> = c
-                    .applied
-                    .iter()
-                    .map(|(s, sched, cpus)| format!("{s} {sched} cpus {cpus}"))
-                    .collect();
+        for (pattern, p) in &self.hop {
+            let get = |m: &str| p.transports.get(m).map(|r| r.latency);
+            if let (Some(i), Some(u), Some(c)) = (get("iceoryx2"), get("uds"), get("channel")) {
                 let _ = writeln!(
                     o,
-                    "  {name} (machine {:.0} % idle, {:.1} % steal, load {:.2}): tuning {}{}; read back: {}",
-                    c.machine_idle_percent,
-                    c.steal_percent,
-                    c.load1,
-                    c.tuning,
-                    if c.bench_cpus.is_empty() {
-                        String::new()
-                    } else {
-                        format!(", benchmark on CPUs {}", c.bench_cpus)
-                    },
-                    applied.join(", ")
-                );
-                for w in &c.warnings {
-                    let _ = writeln!(o, "    warning: {w}");
-                }
-            }
-            let _ = write!(o, "{:<22}", "hop");
-            for name in &self.chain_order {
-                let _ = write!(o, " {:>24}", name);
-            }
-            let _ = writeln!(o);
-            let hop_names: Vec<&str> = chain::HOPS.to_vec();
-            let probe_names: Vec<&'static str> = self
-                .chain
-                .values()
-                .flat_map(|c| c.probe_hops.keys().copied())
-                .fold(Vec::new(), |mut v, k| {
-                    if !v.contains(&k) {
-                        v.push(k);
-                    }
-                    v
-                });
-            for (title, names, probe) in [
-                ("", hop_names, false),
-                (
-                    "the source side, and the hops as latency-probe reports them (simulated radio, emulated board):",
-                    probe_names,
-                    true,
-                ),
-            ] {
-                if !title.is_empty() {
-                    let _ = writeln!(o, "  {title}");
-                }
-                for h in names {
-                    let _ = write!(o, "{h:<22}");
-                    for name in &self.chain_order {
-                        let c = &self.chain[name];
-                        let r = if probe {
-                            c.probe_hops.get(h)
-                        } else {
-                            c.hops.get(h)
-                        };
-                        let cell = r.map_or("-".to_string(), |r| {
-                            let [a, b, m] = r.cells();
-                            format!("{a} / {b} / {m}")
-                        });
-                        let _ = write!(o, " {cell:>24}");
-                    }
-                    let _ = writeln!(o);
-                }
-            }
-            for h in chain::HOPS {
-                let _ = writeln!(o, "  {h}: {}", chain::hop_meaning(h));
-            }
-            let _ = write!(o, "{:<22}", "counts");
-            for name in &self.chain_order {
-                let c = &self.chain[name];
-                let _ = write!(
-                    o,
-                    " {:>24}",
-                    format!("{} fr {} pr {} cmd", c.frames, c.predictions, c.commands)
+                    "  ratio {pattern}: iceoryx2/uds p50 {} p99 {}; iceoryx2/channel p50 {} p99 {}",
+                    ratio(i.p50.median, u.p50.median),
+                    ratio(i.p99.median, u.p99.median),
+                    ratio(i.p50.median, c.p50.median),
+                    ratio(i.p99.median, c.p99.median),
                 );
             }
-            let _ = writeln!(o);
+        }
+    }
+
+    /// The software chain: the configurations, then per hop p50 / p99 / max per configuration.
+    fn text_chain(&self, o: &mut String) {
+        if self.chain.is_empty() {
+            return;
+        }
+        let _ = writeln!(
+            o,
+            "\n== Software chain at full rate (2 × 1000 Hz IMU + 2 × 200 Hz insoles), model: {}; p50 / p99 / max µs, median over {} runs ==",
+            self.model, self.chain_runs
+        );
+        for name in &self.chain_order {
+            let c = &self.chain[name];
+            let applied: Vec<String> = c
+                .applied
+                .iter()
+                .map(|(s, sched, cpus)| format!("{s} {sched} cpus {cpus}"))
+                .collect();
             let _ = writeln!(
                 o,
-                "\n== CPU time at full rate, % of one core (utime+stime from /proc/<pid>/stat), median over runs =="
+                "  {name} (machine {:.0} % idle, {:.1} % steal, load {:.2}): tuning {}{}; read back: {}",
+                c.machine_idle_percent,
+                c.steal_percent,
+                c.load1,
+                c.tuning,
+                if c.bench_cpus.is_empty() {
+                    String::new()
+                } else {
+                    format!(", benchmark on CPUs {}", c.bench_cpus)
+                },
+                applied.join(", ")
             );
-            let mut procs: Vec<String> = Vec::new();
-            for c in self.chain.values() {
-                for k in c.cpu_percent.keys() {
-                    if !procs.contains(k) {
-                        procs.push(k.clone());
-                    }
+            for w in &c.warnings {
+                let _ = writeln!(o, "    warning: {w}");
+            }
+        }
+        let _ = write!(o, "{:<22}", "hop");
+        for name in &self.chain_order {
+            let _ = write!(o, " {:>24}", name);
+        }
+        let _ = writeln!(o);
+        let hop_names: Vec<&str> = chain::HOPS.to_vec();
+        let probe_names: Vec<&'static str> = self
+            .chain
+            .values()
+            .flat_map(|c| c.probe_hops.keys().copied())
+            .fold(Vec::new(), |mut v, k| {
+                if !v.contains(&k) {
+                    v.push(k);
                 }
-            }
-            procs.sort_by_key(|p| {
-                chain::SERVICES
-                    .iter()
-                    .position(|s| s == p)
-                    .unwrap_or(usize::MAX)
+                v
             });
-            let _ = write!(o, "{:<32}", "process");
-            for name in &self.chain_order {
-                let _ = write!(o, " {name:>12}");
+        for (title, names, probe) in [
+            ("", hop_names, false),
+            (
+                "the source side, and the hops as latency-probe reports them (simulated radio, emulated board):",
+                probe_names,
+                true,
+            ),
+        ] {
+            if !title.is_empty() {
+                let _ = writeln!(o, "  {title}");
             }
-            let _ = writeln!(o);
-            for p in procs.iter().chain(["services total".to_string()].iter()) {
-                let _ = write!(o, "{p:<32}");
+            for h in names {
+                let _ = write!(o, "{h:<22}");
                 for name in &self.chain_order {
                     let c = &self.chain[name];
-                    let v = if p == "services total" {
-                        Some(c.cpu_services_percent)
+                    let r = if probe {
+                        c.probe_hops.get(h)
                     } else {
-                        c.cpu_percent.get(p).copied()
+                        c.hops.get(h)
                     };
-                    let cell = v.map_or("-".into(), |s| format!("{:.2}", s.median));
-                    let _ = write!(o, " {cell:>12}");
+                    let cell = r.map_or("-".to_string(), |r| {
+                        let [a, b, m] = r.cells();
+                        format!("{a} / {b} / {m}")
+                    });
+                    let _ = write!(o, " {cell:>24}");
                 }
                 let _ = writeln!(o);
             }
         }
-        if !self.table1.is_empty() {
-            let _ = writeln!(
+        for h in chain::HOPS {
+            let _ = writeln!(o, "  {h}: {}", chain::hop_meaning(h));
+        }
+        let _ = write!(o, "{:<22}", "counts");
+        for name in &self.chain_order {
+            let c = &self.chain[name];
+            let _ = write!(
                 o,
-                "\n== Table 1 on this machine: computation time per prediction (LSTM 32 + FC 16, 12 inputs, 6 outputs) =="
+                " {:>24}",
+                format!("{} fr {} pr {} cmd", c.frames, c.predictions, c.commands)
             );
-            let _ = writeln!(
-                o,
-                "{:>4} {:>14} {:>12} {:>18} {:>18} {:>16}",
-                "n",
-                "per frame µs",
-                "predict µs",
-                "whole window µs",
-                "paper Pi 3B ms",
-                "paper / whole"
-            );
-            for r in &self.table1 {
-                let _ = writeln!(
-                    o,
-                    "{:>4} {:>14} {:>12} {:>18} {:>18.0} {:>16}",
-                    r.n,
-                    fmt_us(r.per_frame_us),
-                    fmt_us(r.predict_us),
-                    fmt_us(r.whole_window_us),
-                    r.paper_pi3b_ms,
-                    format!("{:.0}×", r.paper_pi3b_ms * 1e3 / r.whole_window_us)
-                );
-            }
-            let _ = writeln!(
-                o,
-                "  per frame = push_frame + predict (what exo-predict runs per frame); whole window = reset + n push_frame + predict (a full forward pass, as in the paper)"
-            );
-            if let Some(k) = &self.table1_kernels {
-                o.push_str(&k.render());
+        }
+        let _ = writeln!(o);
+    }
+
+    /// The CPU time of each process per configuration.
+    fn text_cpu(&self, o: &mut String) {
+        if self.chain.is_empty() {
+            return;
+        }
+        let _ = writeln!(
+            o,
+            "\n== CPU time at full rate, % of one core (utime+stime from /proc/<pid>/stat), median over runs =="
+        );
+        let mut procs: Vec<String> = Vec::new();
+        for c in self.chain.values() {
+            for k in c.cpu_percent.keys() {
+                if !procs.contains(k) {
+                    procs.push(k.clone());
+                }
             }
         }
+        procs.sort_by_key(|p| {
+            chain::SERVICES
+                .iter()
+                .position(|s| s == p)
+                .unwrap_or(usize::MAX)
+        });
+        let _ = write!(o, "{:<32}", "process");
+        for name in &self.chain_order {
+            let _ = write!(o, " {name:>12}");
+        }
+        let _ = writeln!(o);
+        for p in procs.iter().chain(["services total".to_string()].iter()) {
+            let _ = write!(o, "{p:<32}");
+            for name in &self.chain_order {
+                let c = &self.chain[name];
+                let v = if p == "services total" {
+                    Some(c.cpu_services_percent)
+                } else {
+                    c.cpu_percent.get(p).copied()
+                };
+                let cell = v.map_or("-".into(), |s| format!("{:.2}", s.median));
+                let _ = write!(o, " {cell:>12}");
+            }
+            let _ = writeln!(o);
+        }
+    }
+
+    /// Table 1: the computation time per prediction, and the kernels.
+    fn text_table1(&self, o: &mut String) {
+        if self.table1.is_empty() {
+            return;
+        }
+        let _ = writeln!(
+            o,
+            "\n== Table 1 on this machine: computation time per prediction (LSTM 32 + FC 16, 12 inputs, 6 outputs) =="
+        );
+        let _ = writeln!(
+            o,
+            "{:>4} {:>14} {:>12} {:>18} {:>18} {:>16}",
+            "n", "per frame µs", "predict µs", "whole window µs", "paper Pi 3B ms", "paper / whole"
+        );
+        for r in &self.table1 {
+            let _ = writeln!(
+                o,
+                "{:>4} {:>14} {:>12} {:>18} {:>18.0} {:>16}",
+                r.n,
+                fmt_us(r.per_frame_us),
+                fmt_us(r.predict_us),
+                fmt_us(r.whole_window_us),
+                r.paper_pi3b_ms,
+                format!("{:.0}×", r.paper_pi3b_ms * 1e3 / r.whole_window_us)
+            );
+        }
+        let _ = writeln!(
+            o,
+            "  per frame = push_frame + predict (what exo-predict runs per frame); whole window = reset + n push_frame + predict (a full forward pass, as in the paper)"
+        );
+        if let Some(k) = &self.table1_kernels {
+            o.push_str(&k.render());
+        }
+    }
+
+    /// The targets (PASS / MISS) and what could not be removed.
+    fn text_targets(&self, o: &mut String) {
         if !self.targets.is_empty() {
             let _ = writeln!(o, "\n== Targets ==");
             for t in &self.targets {
@@ -615,7 +640,6 @@ impl Report {
         if !self.leftovers.is_empty() {
             let _ = writeln!(o, "\nleft behind (could not remove): {:?}", self.leftovers);
         }
-        o
     }
 }
 
