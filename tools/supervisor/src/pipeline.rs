@@ -442,6 +442,361 @@ fn resolve(base: &Path, p: &str) -> PathBuf {
     }
 }
 
+/// `[bus]`: the prefix (else `EXO_BUS_PREFIX`, else the default), checked.
+fn bus_section(ctx: &Ctx<'_>, raw: Option<RawBus>) -> Result<String, PipelineError> {
+    let span = |s: &Spanned<String>| Some(s.span());
+    let bus_prefix = match raw.and_then(|b| b.prefix) {
+        Some(p) => {
+            check_prefix(ctx, "bus.prefix".into(), p.get_ref(), span(&p))?;
+            p.into_inner()
+        }
+        None => {
+            let p = exo_shared::bus::prefix_from_env();
+            let field = format!("bus.prefix (from {})", exo_shared::bus::PREFIX_ENV);
+            check_prefix(ctx, field, &p, None)?;
+            p
+        }
+    };
+    Ok(bus_prefix)
+}
+
+/// What `[supervisor]` sets, resolved.
+struct SupervisorPart {
+    control_socket: PathBuf,
+    state_dir: PathBuf,
+    log_dir: PathBuf,
+    ready_timeout_ms: u64,
+    stop_grace_ms: u64,
+}
+
+/// `[supervisor]`: the control socket, the state and log directories (relative to the file),
+/// the readiness timeout and the stop grace.
+fn supervisor_section(
+    ctx: &Ctx<'_>,
+    base_dir: &Path,
+    bus_prefix: &str,
+    raw: Option<RawSupervisor>,
+) -> Result<SupervisorPart, PipelineError> {
+    let span = |s: &Spanned<String>| Some(s.span());
+    let nspan = |s: &Spanned<u64>| Some(s.span());
+    let sup = raw.unwrap_or(RawSupervisor {
+        log_dir: None,
+        ready_timeout_ms: None,
+        stop_grace_ms: None,
+        control_socket: None,
+        state_dir: None,
+    });
+    let control_socket = match &sup.control_socket {
+        Some(d) => {
+            check_text(
+                ctx,
+                "supervisor.control_socket".into(),
+                d.get_ref(),
+                span(d),
+                true,
+            )?;
+            resolve(base_dir, d.get_ref())
+        }
+        None => crate::control::default_socket_path(bus_prefix),
+    };
+    let state_dir = match &sup.state_dir {
+        Some(d) => {
+            check_text(
+                ctx,
+                "supervisor.state_dir".into(),
+                d.get_ref(),
+                span(d),
+                true,
+            )?;
+            resolve(base_dir, d.get_ref())
+        }
+        None => crate::state::default_state_dir(),
+    };
+    let log_dir = match &sup.log_dir {
+        Some(d) => {
+            check_text(ctx, "supervisor.log_dir".into(), d.get_ref(), span(d), true)?;
+            resolve(base_dir, d.get_ref())
+        }
+        None => base_dir.join(DEFAULT_LOG_DIR),
+    };
+    let ready_timeout_ms = match &sup.ready_timeout_ms {
+        Some(v) => {
+            check_range(
+                ctx,
+                "supervisor.ready_timeout_ms".into(),
+                *v.get_ref(),
+                nspan(v),
+                1,
+                MAX_READY_TIMEOUT_MS,
+                "ms",
+            )?;
+            *v.get_ref()
+        }
+        None => DEFAULT_READY_TIMEOUT_MS,
+    };
+    let stop_grace_ms = match &sup.stop_grace_ms {
+        Some(v) => {
+            check_range(
+                ctx,
+                "supervisor.stop_grace_ms".into(),
+                *v.get_ref(),
+                nspan(v),
+                0,
+                MAX_STOP_GRACE_MS,
+                "ms",
+            )?;
+            *v.get_ref()
+        }
+        None => DEFAULT_STOP_GRACE_MS,
+    };
+    Ok(SupervisorPart {
+        control_socket,
+        state_dir,
+        log_dir,
+        ready_timeout_ms,
+        stop_grace_ms,
+    })
+}
+
+/// One `[[service]]` (the `i`-th): name (unique: `seen` holds the names so far), command,
+/// arguments, environment, wait mode, working directory, restart policy and tuning.
+fn service_section(
+    ctx: &Ctx<'_>,
+    base_dir: &Path,
+    i: usize,
+    s: RawService,
+    seen: &mut HashMap<String, usize>,
+) -> Result<ServiceSpec, PipelineError> {
+    let span = |s: &Spanned<String>| Some(s.span());
+    let f = |name: &str| format!("service[{i}].{name}");
+    check_name(ctx, f("name"), s.name.get_ref(), span(&s.name))?;
+    if let Some(first) = seen.insert(s.name.get_ref().clone(), i) {
+        return Err(ctx.invalid(
+            span(&s.name),
+            f("name"),
+            format!(
+                "duplicate service name {:?} (also service[{first}])",
+                s.name.get_ref()
+            ),
+        ));
+    }
+    check_text(
+        ctx,
+        f("command"),
+        s.command.get_ref(),
+        span(&s.command),
+        true,
+    )?;
+    for (j, a) in s.args.iter().enumerate() {
+        check_text(
+            ctx,
+            format!("service[{i}].args[{j}]"),
+            a.get_ref(),
+            span(a),
+            false,
+        )?;
+    }
+    let mut env = BTreeMap::new();
+    for (k, v) in s.env {
+        let field = format!("service[{i}].env.{}", k.get_ref());
+        check_env_key(ctx, field.clone(), k.get_ref(), span(&k))?;
+        check_text(ctx, field, &v, span(&k), false)?;
+        env.insert(k.into_inner(), v);
+    }
+    // The wait mode reaches the service's runner as EXO_WAIT.
+    if let Some(w) = &s.wait {
+        if exo_shared::runner::WaitMode::parse(w.get_ref()).is_err() {
+            return Err(ctx.invalid(
+                span(w),
+                f("wait"),
+                format!("{:?}: expected \"event\" or \"spin\"", w.get_ref()),
+            ));
+        }
+        env.insert(
+            exo_shared::runner::WAIT_ENV.to_string(),
+            w.get_ref().clone(),
+        );
+    }
+    let cwd = match &s.cwd {
+        Some(c) => {
+            check_text(ctx, f("cwd"), c.get_ref(), span(c), true)?;
+            resolve(base_dir, c.get_ref())
+        }
+        None => base_dir.to_path_buf(),
+    };
+    let get = |v: &Option<Spanned<u64>>, default: u64| v.as_ref().map_or(default, |v| *v.get_ref());
+    let delay = get(&s.restart_delay_ms, DEFAULT_RESTART_DELAY_MS);
+    let max_delay = get(
+        &s.max_restart_delay_ms,
+        DEFAULT_MAX_RESTART_DELAY_MS.max(delay),
+    );
+    let window = get(&s.restart_window_s, DEFAULT_RESTART_WINDOW_S);
+    check_range(
+        ctx,
+        f("restart_delay_ms"),
+        delay,
+        s.restart_delay_ms.as_ref().map(|v| v.span()),
+        1,
+        MAX_DELAY_MS,
+        "ms",
+    )?;
+    check_range(
+        ctx,
+        f("max_restart_delay_ms"),
+        max_delay,
+        s.max_restart_delay_ms.as_ref().map(|v| v.span()),
+        1,
+        MAX_DELAY_MS,
+        "ms",
+    )?;
+    if max_delay < delay {
+        return Err(ctx.invalid(
+            s.max_restart_delay_ms.as_ref().map(|v| v.span()),
+            f("max_restart_delay_ms"),
+            format!("{max_delay} ms is smaller than restart_delay_ms = {delay} ms"),
+        ));
+    }
+    check_range(
+        ctx,
+        f("restart_window_s"),
+        window,
+        s.restart_window_s.as_ref().map(|v| v.span()),
+        1,
+        MAX_WINDOW_S,
+        "s",
+    )?;
+    let cpus: Option<AtSpan<Vec<AtSpan<u64>>>> = s.cpu_affinity.as_ref().map(|l| {
+        (
+            l.get_ref()
+                .iter()
+                .map(|c| (*c.get_ref(), Some(c.span())))
+                .collect(),
+            Some(l.span()),
+        )
+    });
+    check_tuning(
+        ctx,
+        i,
+        s.realtime_priority
+            .as_ref()
+            .map(|p| (*p.get_ref(), Some(p.span()))),
+        cpus.as_ref().map(|(l, sp)| (l.as_slice(), sp.clone())),
+    )?;
+    let tuning = Tuning {
+        // In 1..=99 (checked above).
+        realtime_priority: s.realtime_priority.map(|p| p.into_inner() as u8),
+        cpu_affinity: cpus
+            .map(|(l, _)| l.into_iter().map(|(c, _)| c as usize).collect())
+            .unwrap_or_default(),
+        lock_memory: s.lock_memory.unwrap_or(false),
+    };
+    Ok(ServiceSpec {
+        name: s.name.into_inner(),
+        command: s.command.into_inner(),
+        args: s.args.into_iter().map(Spanned::into_inner).collect(),
+        env,
+        cwd,
+        restart: s.restart.unwrap_or(RestartPolicy::OnFailure),
+        restart_delay: ms(delay),
+        max_restart_delay: ms(max_delay),
+        max_restarts: s.max_restarts.unwrap_or(DEFAULT_MAX_RESTARTS),
+        restart_window: Duration::from_secs(window),
+        ready: s.ready.unwrap_or(true),
+        tuning,
+    })
+}
+
+/// `[swap]`: the predictor service, the shadow comparison, the handover and the standby.
+fn swap_section(
+    ctx: &Ctx<'_>,
+    raw: Option<RawSwap>,
+    services: &[ServiceSpec],
+) -> Result<SwapSettings, PipelineError> {
+    let span = |s: &Spanned<String>| Some(s.span());
+    let nspan = |s: &Spanned<u64>| Some(s.span());
+    let mut swap = SwapSettings::defaults_for(services);
+    if let Some(w) = raw {
+        if let Some(name) = &w.service {
+            if !services.iter().any(|s| &s.name == name.get_ref()) {
+                return Err(ctx.invalid(
+                    span(name),
+                    "swap.service".into(),
+                    format!(
+                        "no service is called {:?} (services: {})",
+                        name.get_ref(),
+                        services
+                            .iter()
+                            .map(|s| s.name.as_str())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    ),
+                ));
+            }
+            swap.service = Some(name.get_ref().clone());
+        }
+        if let Some(v) = &w.shadow_frames {
+            check_range(
+                ctx,
+                "swap.shadow_frames".into(),
+                *v.get_ref(),
+                nspan(v),
+                1,
+                100_000,
+                "frames",
+            )?;
+            swap.shadow_frames = *v.get_ref() as u32;
+        }
+        if let Some(v) = &w.gate_mae_n {
+            let g = *v.get_ref();
+            if !(g.is_finite() && g > 0.0) {
+                return Err(ctx.invalid(
+                    Some(v.span()),
+                    "swap.gate_mae_n".into(),
+                    format!("{g} is not a positive force in N"),
+                ));
+            }
+            swap.gate_mae_n = g;
+        }
+        if let Some(v) = &w.handover_margin_frames {
+            check_range(
+                ctx,
+                "swap.handover_margin_frames".into(),
+                *v.get_ref(),
+                nspan(v),
+                2,
+                1_000,
+                "frames",
+            )?;
+            swap.handover_margin_frames = *v.get_ref() as u32;
+        }
+        if let Some(v) = &w.timeout_ms {
+            check_range(
+                ctx,
+                "swap.timeout_ms".into(),
+                *v.get_ref(),
+                nspan(v),
+                100,
+                MAX_READY_TIMEOUT_MS,
+                "ms",
+            )?;
+            swap.timeout = ms(*v.get_ref());
+        }
+        if let Some(v) = &w.standby {
+            if *v.get_ref() && swap.service.is_none() {
+                return Err(ctx.invalid(
+                    Some(v.span()),
+                    "swap.standby".into(),
+                    "a standby needs a predictor service: name it with swap.service (no \
+                     service is called \"predict\")"
+                        .into(),
+                ));
+            }
+            swap.standby = *v.get_ref();
+        }
+    }
+    Ok(swap)
+}
+
 fn ms(v: u64) -> Duration {
     Duration::from_millis(v)
 }
@@ -459,6 +814,10 @@ impl Pipeline {
 
     /// Parses and validates pipeline text. `origin` names it in errors; its parent directory
     /// (or the current directory when it has none) is the base of relative paths.
+    ///
+    /// The raw TOML values are read in one pass ([`RawFile`]); each section is then checked
+    /// and resolved by its own function, in the file's order: `[bus]`, `[supervisor]`, every
+    /// `[[service]]`, `[swap]`.
     pub fn from_str(text: &str, origin: impl AsRef<Path>) -> Result<Self, PipelineError> {
         let origin_path = origin.as_ref();
         let origin = origin_path.display().to_string();
@@ -472,102 +831,8 @@ impl Pipeline {
             origin: &origin,
             text: Some(text),
         };
-        let span = |s: &Spanned<String>| Some(s.span());
-        let nspan = |s: &Spanned<u64>| Some(s.span());
-
-        // [bus]
-        let bus_prefix = match raw.bus.and_then(|b| b.prefix) {
-            Some(p) => {
-                check_prefix(&ctx, "bus.prefix".into(), p.get_ref(), span(&p))?;
-                p.into_inner()
-            }
-            None => {
-                let p = exo_shared::bus::prefix_from_env();
-                let field = format!("bus.prefix (from {})", exo_shared::bus::PREFIX_ENV);
-                check_prefix(&ctx, field, &p, None)?;
-                p
-            }
-        };
-
-        // [supervisor]
-        let sup = raw.supervisor.unwrap_or(RawSupervisor {
-            log_dir: None,
-            ready_timeout_ms: None,
-            stop_grace_ms: None,
-            control_socket: None,
-            state_dir: None,
-        });
-        let control_socket = match &sup.control_socket {
-            Some(d) => {
-                check_text(
-                    &ctx,
-                    "supervisor.control_socket".into(),
-                    d.get_ref(),
-                    span(d),
-                    true,
-                )?;
-                resolve(&base_dir, d.get_ref())
-            }
-            None => crate::control::default_socket_path(&bus_prefix),
-        };
-        let state_dir = match &sup.state_dir {
-            Some(d) => {
-                check_text(
-                    &ctx,
-                    "supervisor.state_dir".into(),
-                    d.get_ref(),
-                    span(d),
-                    true,
-                )?;
-                resolve(&base_dir, d.get_ref())
-            }
-            None => crate::state::default_state_dir(),
-        };
-        let log_dir = match &sup.log_dir {
-            Some(d) => {
-                check_text(
-                    &ctx,
-                    "supervisor.log_dir".into(),
-                    d.get_ref(),
-                    span(d),
-                    true,
-                )?;
-                resolve(&base_dir, d.get_ref())
-            }
-            None => base_dir.join(DEFAULT_LOG_DIR),
-        };
-        let ready_timeout_ms = match &sup.ready_timeout_ms {
-            Some(v) => {
-                check_range(
-                    &ctx,
-                    "supervisor.ready_timeout_ms".into(),
-                    *v.get_ref(),
-                    nspan(v),
-                    1,
-                    MAX_READY_TIMEOUT_MS,
-                    "ms",
-                )?;
-                *v.get_ref()
-            }
-            None => DEFAULT_READY_TIMEOUT_MS,
-        };
-        let stop_grace_ms = match &sup.stop_grace_ms {
-            Some(v) => {
-                check_range(
-                    &ctx,
-                    "supervisor.stop_grace_ms".into(),
-                    *v.get_ref(),
-                    nspan(v),
-                    0,
-                    MAX_STOP_GRACE_MS,
-                    "ms",
-                )?;
-                *v.get_ref()
-            }
-            None => DEFAULT_STOP_GRACE_MS,
-        };
-
-        // [[service]]
+        let bus_prefix = bus_section(&ctx, raw.bus)?;
+        let sup = supervisor_section(&ctx, &base_dir, &bus_prefix, raw.supervisor)?;
         if raw.service.is_empty() {
             return Err(ctx.invalid(
                 None,
@@ -578,238 +843,19 @@ impl Pipeline {
         let mut seen: HashMap<String, usize> = HashMap::new();
         let mut services = Vec::with_capacity(raw.service.len());
         for (i, s) in raw.service.into_iter().enumerate() {
-            let f = |name: &str| format!("service[{i}].{name}");
-            check_name(&ctx, f("name"), s.name.get_ref(), span(&s.name))?;
-            if let Some(first) = seen.insert(s.name.get_ref().clone(), i) {
-                return Err(ctx.invalid(
-                    span(&s.name),
-                    f("name"),
-                    format!(
-                        "duplicate service name {:?} (also service[{first}])",
-                        s.name.get_ref()
-                    ),
-                ));
-            }
-            check_text(
-                &ctx,
-                f("command"),
-                s.command.get_ref(),
-                span(&s.command),
-                true,
-            )?;
-            for (j, a) in s.args.iter().enumerate() {
-                check_text(
-                    &ctx,
-                    format!("service[{i}].args[{j}]"),
-                    a.get_ref(),
-                    span(a),
-                    false,
-                )?;
-            }
-            let mut env = BTreeMap::new();
-            for (k, v) in s.env {
-                let field = format!("service[{i}].env.{}", k.get_ref());
-                check_env_key(&ctx, field.clone(), k.get_ref(), span(&k))?;
-                check_text(&ctx, field, &v, span(&k), false)?;
-                env.insert(k.into_inner(), v);
-            }
-            // The wait mode reaches the service's runner as EXO_WAIT.
-            if let Some(w) = &s.wait {
-                if exo_shared::runner::WaitMode::parse(w.get_ref()).is_err() {
-                    return Err(ctx.invalid(
-                        span(w),
-                        f("wait"),
-                        format!("{:?}: expected \"event\" or \"spin\"", w.get_ref()),
-                    ));
-                }
-                env.insert(
-                    exo_shared::runner::WAIT_ENV.to_string(),
-                    w.get_ref().clone(),
-                );
-            }
-            let cwd = match &s.cwd {
-                Some(c) => {
-                    check_text(&ctx, f("cwd"), c.get_ref(), span(c), true)?;
-                    resolve(&base_dir, c.get_ref())
-                }
-                None => base_dir.clone(),
-            };
-            let get = |v: &Option<Spanned<u64>>, default: u64| {
-                v.as_ref().map_or(default, |v| *v.get_ref())
-            };
-            let delay = get(&s.restart_delay_ms, DEFAULT_RESTART_DELAY_MS);
-            let max_delay = get(
-                &s.max_restart_delay_ms,
-                DEFAULT_MAX_RESTART_DELAY_MS.max(delay),
-            );
-            let window = get(&s.restart_window_s, DEFAULT_RESTART_WINDOW_S);
-            check_range(
-                &ctx,
-                f("restart_delay_ms"),
-                delay,
-                s.restart_delay_ms.as_ref().map(|v| v.span()),
-                1,
-                MAX_DELAY_MS,
-                "ms",
-            )?;
-            check_range(
-                &ctx,
-                f("max_restart_delay_ms"),
-                max_delay,
-                s.max_restart_delay_ms.as_ref().map(|v| v.span()),
-                1,
-                MAX_DELAY_MS,
-                "ms",
-            )?;
-            if max_delay < delay {
-                return Err(ctx.invalid(
-                    s.max_restart_delay_ms.as_ref().map(|v| v.span()),
-                    f("max_restart_delay_ms"),
-                    format!("{max_delay} ms is smaller than restart_delay_ms = {delay} ms"),
-                ));
-            }
-            check_range(
-                &ctx,
-                f("restart_window_s"),
-                window,
-                s.restart_window_s.as_ref().map(|v| v.span()),
-                1,
-                MAX_WINDOW_S,
-                "s",
-            )?;
-            let cpus: Option<AtSpan<Vec<AtSpan<u64>>>> = s.cpu_affinity.as_ref().map(|l| {
-                (
-                    l.get_ref()
-                        .iter()
-                        .map(|c| (*c.get_ref(), Some(c.span())))
-                        .collect(),
-                    Some(l.span()),
-                )
-            });
-            check_tuning(
-                &ctx,
-                i,
-                s.realtime_priority
-                    .as_ref()
-                    .map(|p| (*p.get_ref(), Some(p.span()))),
-                cpus.as_ref().map(|(l, sp)| (l.as_slice(), sp.clone())),
-            )?;
-            let tuning = Tuning {
-                // In 1..=99 (checked above).
-                realtime_priority: s.realtime_priority.map(|p| p.into_inner() as u8),
-                cpu_affinity: cpus
-                    .map(|(l, _)| l.into_iter().map(|(c, _)| c as usize).collect())
-                    .unwrap_or_default(),
-                lock_memory: s.lock_memory.unwrap_or(false),
-            };
-            services.push(ServiceSpec {
-                name: s.name.into_inner(),
-                command: s.command.into_inner(),
-                args: s.args.into_iter().map(Spanned::into_inner).collect(),
-                env,
-                cwd,
-                restart: s.restart.unwrap_or(RestartPolicy::OnFailure),
-                restart_delay: ms(delay),
-                max_restart_delay: ms(max_delay),
-                max_restarts: s.max_restarts.unwrap_or(DEFAULT_MAX_RESTARTS),
-                restart_window: Duration::from_secs(window),
-                ready: s.ready.unwrap_or(true),
-                tuning,
-            });
+            services.push(service_section(&ctx, &base_dir, i, s, &mut seen)?);
         }
-
-        // [swap]
-        let mut swap = SwapSettings::defaults_for(&services);
-        if let Some(w) = raw.swap {
-            if let Some(name) = &w.service {
-                if !services.iter().any(|s| &s.name == name.get_ref()) {
-                    return Err(ctx.invalid(
-                        span(name),
-                        "swap.service".into(),
-                        format!(
-                            "no service is called {:?} (services: {})",
-                            name.get_ref(),
-                            services
-                                .iter()
-                                .map(|s| s.name.as_str())
-                                .collect::<Vec<_>>()
-                                .join(", ")
-                        ),
-                    ));
-                }
-                swap.service = Some(name.get_ref().clone());
-            }
-            if let Some(v) = &w.shadow_frames {
-                check_range(
-                    &ctx,
-                    "swap.shadow_frames".into(),
-                    *v.get_ref(),
-                    nspan(v),
-                    1,
-                    100_000,
-                    "frames",
-                )?;
-                swap.shadow_frames = *v.get_ref() as u32;
-            }
-            if let Some(v) = &w.gate_mae_n {
-                let g = *v.get_ref();
-                if !(g.is_finite() && g > 0.0) {
-                    return Err(ctx.invalid(
-                        Some(v.span()),
-                        "swap.gate_mae_n".into(),
-                        format!("{g} is not a positive force in N"),
-                    ));
-                }
-                swap.gate_mae_n = g;
-            }
-            if let Some(v) = &w.handover_margin_frames {
-                check_range(
-                    &ctx,
-                    "swap.handover_margin_frames".into(),
-                    *v.get_ref(),
-                    nspan(v),
-                    2,
-                    1_000,
-                    "frames",
-                )?;
-                swap.handover_margin_frames = *v.get_ref() as u32;
-            }
-            if let Some(v) = &w.timeout_ms {
-                check_range(
-                    &ctx,
-                    "swap.timeout_ms".into(),
-                    *v.get_ref(),
-                    nspan(v),
-                    100,
-                    MAX_READY_TIMEOUT_MS,
-                    "ms",
-                )?;
-                swap.timeout = ms(*v.get_ref());
-            }
-            if let Some(v) = &w.standby {
-                if *v.get_ref() && swap.service.is_none() {
-                    return Err(ctx.invalid(
-                        Some(v.span()),
-                        "swap.standby".into(),
-                        "a standby needs a predictor service: name it with swap.service (no \
-                         service is called \"predict\")"
-                            .into(),
-                    ));
-                }
-                swap.standby = *v.get_ref();
-            }
-        }
-
+        let swap = swap_section(&ctx, raw.swap, &services)?;
         Ok(Self {
             origin,
             base_dir,
             bus_prefix,
-            log_dir,
-            ready_timeout: ms(ready_timeout_ms),
-            stop_grace: ms(stop_grace_ms),
+            log_dir: sup.log_dir,
+            ready_timeout: ms(sup.ready_timeout_ms),
+            stop_grace: ms(sup.stop_grace_ms),
             services,
-            control_socket,
-            state_dir,
+            control_socket: sup.control_socket,
+            state_dir: sup.state_dir,
             swap,
         })
     }
