@@ -37,7 +37,7 @@ use rand_distr::StandardNormal;
 
 use super::curve::{Curve, bump, quintic};
 use super::warp::{Ou, RateMod, Warp};
-use super::{G, SubjectParams, TrialPlan, fnv1a, mix};
+use super::{Bout, G, SubjectParams, TrialPlan, fnv1a, mix};
 
 /// Gait event kind.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -254,152 +254,60 @@ pub struct Walker {
     mount: [Mat3; 2],
 }
 
-impl Walker {
-    /// The walk of `plan` by `subject`; the per-step variability is drawn from
-    /// (`seed`, subject, plan name), so the same arguments give the same walk.
-    pub fn new(subject: &SubjectParams, plan: &TrialPlan, seed: u64) -> Self {
-        let mut rng =
-            ChaCha8Rng::seed_from_u64(mix(mix(seed, subject.key), fnv1a(plan.name.as_bytes())));
-        let sway_ap = Sway::new(&mut rng, [0.25, 0.15, 0.07], [0.17, 0.35, 0.7]);
-        let sway_ml = Sway::new(&mut rng, [0.18, 0.10, 0.05], [0.13, 0.3, 0.8]);
-        // the centre of pressure: its own sway plus a slow drift within a pause
-        let fsway_ap = Sway::new(&mut rng, [0.35, 0.15, 0.06], [0.03, 0.21, 0.55]);
-        let fsway_ml = Sway::new(&mut rng, [0.7, 0.12, 0.05], [0.025, 0.19, 0.6]);
-        let pause_share = (subject.stand_share_left + 0.05 * gauss(&mut rng)).clamp(0.35, 0.65);
-        let push = Ou::new(mix(rng.random::<u64>(), 0x9054), plan.duration_s, 0.3);
-        let warp_seed = rng.random::<u64>();
-        let mount = std::array::from_fn(|s| {
-            let m = subject.mount_deg[s];
-            mul(
-                &mul(&rot_z(m[2].to_radians()), &rot_y(m[1].to_radians())),
-                &rot_x(m[0].to_radians()),
-            )
-        });
-        let stand_tilt = subject.stand_tilt_deg.map(f64::to_radians);
-        let mut w = Walker {
-            duration_s: plan.duration_s,
-            weight_n: subject.body_weight_n(),
-            theta: Default::default(),
-            rollover: Default::default(),
-            blend: Default::default(),
-            lean: Curve::default(),
-            share_left: Curve::default(),
-            dyn_amp: Curve::default(),
-            activity: Curve::default(),
-            cycles: Vec::new(),
-            moves: Default::default(),
-            events_tau: Vec::new(),
-            bouts_tau: Vec::new(),
-            events: Vec::new(),
-            bouts: Vec::new(),
-            heading: Curve::default(),
-            heading_now: 0.0,
-            pause_share,
-            pause_ap: Curve::default(),
-            transitions: Vec::new(),
-            warp: Warp::new(0, 0.0, 0.0, 0.0, &|_| 0.0),
-            push,
-            kicks: Vec::new(),
-            sway_ap,
-            sway_ml,
-            fsway_ap,
-            fsway_ml,
-            stand_tilt,
-            stand_share_left: subject.stand_share_left,
-            stand_cells: subject.stand_cells,
-            mid_weight: subject.mid_weight,
-            heel_end: subject.heel_end,
-            toe_start: subject.toe_start,
-            sensor_height: subject.sensor_height_m,
-            mount,
-        };
-        for (f, &tilt) in stand_tilt.iter().enumerate() {
-            w.theta[f].push(0.0, tilt, 0.0);
-            w.rollover[f].push(0.0, 0.3, 0.0);
-            w.blend[f].push(0.0, 0.0, 0.0);
+/// One bout's schedule on τ (the wearer's own clock, before the warp) and what its steps look
+/// like: toe-offs, heel strikes, swing and double-support durations, step lengths and shank
+/// angles. Drawn by [`BoutPlan::draw`]; the channels of the bout are built from it.
+struct BoutPlan {
+    /// Index of the bout in the trial.
+    index: usize,
+    t0: f64,
+    n: usize,
+    lead: usize,
+    trail: usize,
+    /// Speed factor (clamped) and the amplitude factor it gives.
+    v: f64,
+    amp_v: f64,
+    ds_nom: f64,
+    stance_nom: f64,
+    /// Nominal step length, m.
+    len: f64,
+    /// The anticipatory postural adjustment before the first toe-off, s.
+    tau: f64,
+    lean_fwd: f64,
+    pre_shift: f64,
+    to: Vec<f64>,
+    hs: Vec<f64>,
+    sw: Vec<f64>,
+    ds: Vec<f64>,
+    ahead: Vec<f64>,
+    behind: Vec<f64>,
+    /// Back in quiet standing.
+    t_end: f64,
+    th_to: Vec<f64>,
+    th_hs: Vec<f64>,
+}
+
+impl BoutPlan {
+    /// The leg of step `k`.
+    fn leg(&self, k: usize) -> usize {
+        if k.is_multiple_of(2) {
+            self.lead
+        } else {
+            self.trail
         }
-        w.lean.push(0.0, 0.0, 0.0);
-        w.share_left.push(0.0, pause_share, 0.0);
-        w.heading.push(0.0, 0.0, 0.0);
-        w.pause_ap.push(0.0, 0.04 * gauss(&mut rng), 0.0);
-        w.dyn_amp.push(0.0, 0.0, 0.0);
-        w.activity.push(0.0, 0.0, 0.0);
-        let mut t_free = 0.0f64;
-        for (bi, bout) in plan.bouts.iter().enumerate() {
-            let t0 = bout.t_start_s.max(t_free + 0.3);
-            t_free = w.add_bout(
-                subject,
-                &mut rng,
-                bi,
-                t0,
-                bout.steps,
-                bout.start_leg.min(1),
-                bout.speed,
-            );
-        }
-        // the wearer's clock: the schedule's timing varies as it is walked
-        let sd_fast = 2.0 * subject.step_cv;
-        let (activity, transitions) = (&w.activity, &w.transitions);
-        w.warp = Warp::new(warp_seed, plan.duration_s, sd_fast, SLOW_SD, &|tau| {
-            noise_gain_at(activity, transitions, tau)
-        });
-        w.retime();
-        w
     }
 
-    /// Real-time events and bouts from the τ schedule and the warp.
-    fn retime(&mut self) {
-        let warp = &self.warp;
-        self.events.clear();
-        self.events
-            .extend(self.events_tau.iter().map(|e| GaitEvent {
-                t_s: warp.real(e.t_s),
-                ..*e
-            }));
-        self.bouts.clear();
-        self.bouts.extend(self.bouts_tau.iter().map(|b| BoutTiming {
-            t_shift_s: warp.real(b.t_shift_s),
-            t_first_toe_off_s: warp.real(b.t_first_toe_off_s),
-            t_last_heel_strike_s: warp.real(b.t_last_heel_strike_s),
-            t_still_s: warp.real(b.t_still_s),
-            ..*b
-        }));
-    }
-
-    /// Changes the wearer's rate from real time `t0` to `t1` (closed loop): `add` to the rate,
-    /// `noise_gain` times the step-to-step variability. Nothing before `t0` changes.
-    pub(crate) fn modulate(&mut self, t0: f64, t1: f64, add: f64, noise_gain: f64) {
-        let (activity, transitions) = (&self.activity, &self.transitions);
-        self.warp.add_mod(
-            RateMod {
-                t0,
-                t1,
-                add,
-                noise_gain,
-            },
-            &|tau| noise_gain_at(activity, transitions, tau),
-        );
-        self.retime();
-    }
-
-    /// A jolt of the shank of `foot` at real time `t` (pitch rate, rad/s, decaying).
-    pub(crate) fn kick(&mut self, t: f64, foot: usize, amp: f64) {
-        self.kicks.push((t, foot.min(1), amp));
-    }
-
-    #[allow(clippy::too_many_arguments)]
-    fn add_bout(
-        &mut self,
+    /// Draws the schedule of bout `index` starting at `t0`.
+    fn draw(
         sp: &SubjectParams,
         rng: &mut ChaCha8Rng,
-        bi: usize,
+        index: usize,
         t0: f64,
-        steps: u32,
-        lead: usize,
-        speed: f64,
-    ) -> f64 {
-        let n = steps.max(2) as usize;
-        let v = speed.clamp(0.5, 1.6);
+        bout: &Bout,
+    ) -> BoutPlan {
+        let n = bout.steps.max(2) as usize;
+        let lead = bout.start_leg.min(1);
+        let v = bout.speed.clamp(0.5, 1.6);
         let amp_v = v.powf(0.55);
         let t_step = sp.step_time_s(v);
         let sw_nom = sp.swing_fraction * 2.0 * t_step;
@@ -475,6 +383,185 @@ impl Walker {
                     * (1.0 + 0.04 * gauss(rng))
             })
             .collect();
+        BoutPlan {
+            index,
+            t0,
+            n,
+            lead,
+            trail,
+            v,
+            amp_v,
+            ds_nom,
+            stance_nom,
+            len,
+            tau,
+            lean_fwd,
+            pre_shift,
+            to,
+            hs,
+            sw,
+            ds,
+            ahead,
+            behind,
+            t_end,
+            th_to,
+            th_hs,
+        }
+    }
+}
+
+impl Walker {
+    /// The walk of `plan` by `subject`; the per-step variability is drawn from
+    /// (`seed`, subject, plan name), so the same arguments give the same walk.
+    pub fn new(subject: &SubjectParams, plan: &TrialPlan, seed: u64) -> Self {
+        let mut rng =
+            ChaCha8Rng::seed_from_u64(mix(mix(seed, subject.key), fnv1a(plan.name.as_bytes())));
+        let sway_ap = Sway::new(&mut rng, [0.25, 0.15, 0.07], [0.17, 0.35, 0.7]);
+        let sway_ml = Sway::new(&mut rng, [0.18, 0.10, 0.05], [0.13, 0.3, 0.8]);
+        // the centre of pressure: its own sway plus a slow drift within a pause
+        let fsway_ap = Sway::new(&mut rng, [0.35, 0.15, 0.06], [0.03, 0.21, 0.55]);
+        let fsway_ml = Sway::new(&mut rng, [0.7, 0.12, 0.05], [0.025, 0.19, 0.6]);
+        let pause_share = (subject.stand_share_left + 0.05 * gauss(&mut rng)).clamp(0.35, 0.65);
+        let push = Ou::new(mix(rng.random::<u64>(), 0x9054), plan.duration_s, 0.3);
+        let warp_seed = rng.random::<u64>();
+        let mount = std::array::from_fn(|s| {
+            let m = subject.mount_deg[s];
+            mul(
+                &mul(&rot_z(m[2].to_radians()), &rot_y(m[1].to_radians())),
+                &rot_x(m[0].to_radians()),
+            )
+        });
+        let stand_tilt = subject.stand_tilt_deg.map(f64::to_radians);
+        let mut w = Walker {
+            duration_s: plan.duration_s,
+            weight_n: subject.body_weight_n(),
+            theta: Default::default(),
+            rollover: Default::default(),
+            blend: Default::default(),
+            lean: Curve::default(),
+            share_left: Curve::default(),
+            dyn_amp: Curve::default(),
+            activity: Curve::default(),
+            cycles: Vec::new(),
+            moves: Default::default(),
+            events_tau: Vec::new(),
+            bouts_tau: Vec::new(),
+            events: Vec::new(),
+            bouts: Vec::new(),
+            heading: Curve::default(),
+            heading_now: 0.0,
+            pause_share,
+            pause_ap: Curve::default(),
+            transitions: Vec::new(),
+            warp: Warp::new(0, 0.0, 0.0, 0.0, &|_| 0.0),
+            push,
+            kicks: Vec::new(),
+            sway_ap,
+            sway_ml,
+            fsway_ap,
+            fsway_ml,
+            stand_tilt,
+            stand_share_left: subject.stand_share_left,
+            stand_cells: subject.stand_cells,
+            mid_weight: subject.mid_weight,
+            heel_end: subject.heel_end,
+            toe_start: subject.toe_start,
+            sensor_height: subject.sensor_height_m,
+            mount,
+        };
+        for (f, &tilt) in stand_tilt.iter().enumerate() {
+            w.theta[f].push(0.0, tilt, 0.0);
+            w.rollover[f].push(0.0, 0.3, 0.0);
+            w.blend[f].push(0.0, 0.0, 0.0);
+        }
+        w.lean.push(0.0, 0.0, 0.0);
+        w.share_left.push(0.0, pause_share, 0.0);
+        w.heading.push(0.0, 0.0, 0.0);
+        w.pause_ap.push(0.0, 0.04 * gauss(&mut rng), 0.0);
+        w.dyn_amp.push(0.0, 0.0, 0.0);
+        w.activity.push(0.0, 0.0, 0.0);
+        let mut t_free = 0.0f64;
+        for (bi, bout) in plan.bouts.iter().enumerate() {
+            let t0 = bout.t_start_s.max(t_free + 0.3);
+            t_free = w.add_bout(subject, &mut rng, bi, t0, bout);
+        }
+        // the wearer's clock: the schedule's timing varies as it is walked
+        let sd_fast = 2.0 * subject.step_cv;
+        let (activity, transitions) = (&w.activity, &w.transitions);
+        w.warp = Warp::new(warp_seed, plan.duration_s, sd_fast, SLOW_SD, &|tau| {
+            noise_gain_at(activity, transitions, tau)
+        });
+        w.retime();
+        w
+    }
+
+    /// Real-time events and bouts from the τ schedule and the warp.
+    fn retime(&mut self) {
+        let warp = &self.warp;
+        self.events.clear();
+        self.events
+            .extend(self.events_tau.iter().map(|e| GaitEvent {
+                t_s: warp.real(e.t_s),
+                ..*e
+            }));
+        self.bouts.clear();
+        self.bouts.extend(self.bouts_tau.iter().map(|b| BoutTiming {
+            t_shift_s: warp.real(b.t_shift_s),
+            t_first_toe_off_s: warp.real(b.t_first_toe_off_s),
+            t_last_heel_strike_s: warp.real(b.t_last_heel_strike_s),
+            t_still_s: warp.real(b.t_still_s),
+            ..*b
+        }));
+    }
+
+    /// Changes the wearer's rate from real time `t0` to `t1` (closed loop): `add` to the rate,
+    /// `noise_gain` times the step-to-step variability. Nothing before `t0` changes.
+    pub(crate) fn modulate(&mut self, t0: f64, t1: f64, add: f64, noise_gain: f64) {
+        let (activity, transitions) = (&self.activity, &self.transitions);
+        self.warp.add_mod(
+            RateMod {
+                t0,
+                t1,
+                add,
+                noise_gain,
+            },
+            &|tau| noise_gain_at(activity, transitions, tau),
+        );
+        self.retime();
+    }
+
+    /// A jolt of the shank of `foot` at real time `t` (pitch rate, rad/s, decaying).
+    pub(crate) fn kick(&mut self, t: f64, foot: usize, amp: f64) {
+        self.kicks.push((t, foot.min(1), amp));
+    }
+
+    /// Adds one bout (from its plan in the protocol, starting at `t0`) to every channel;
+    /// returns when the wearer stands still again. The random draws come in a fixed order:
+    /// the schedule, the turn, each foot's steps, the lean, the weight share, the load.
+    fn add_bout(
+        &mut self,
+        sp: &SubjectParams,
+        rng: &mut ChaCha8Rng,
+        index: usize,
+        t0: f64,
+        bout: &Bout,
+    ) -> f64 {
+        let b = BoutPlan::draw(sp, rng, index, t0, bout);
+        self.add_events(rng, &b);
+        for f in 0..2 {
+            self.add_foot(sp, rng, &b, f);
+        }
+        self.add_lean(sp, rng, &b);
+        self.add_weight_share(rng, &b);
+        self.add_load_and_activity(sp, rng, &b);
+        b.t_end
+    }
+
+    /// The bout's gait events, its start and stop transitions, a turn, its timing.
+    fn add_events(&mut self, rng: &mut ChaCha8Rng, b: &BoutPlan) {
+        let (n, bi, t0, lead, t_end) = (b.n, b.index, b.t0, b.lead, b.t_end);
+        let (to, hs) = (&b.to, &b.hs);
+        let leg = |k: usize| b.leg(k);
         for k in 0..n {
             let f = leg(k);
             self.events_tau.push(GaitEvent {
@@ -511,127 +598,146 @@ impl Walker {
             steps: n as u32,
             start_leg: lead,
         });
+    }
 
-        // --- per foot: shank angle, roll-over progress, blend, ankle path ------------------
-        for f in 0..2 {
-            let th0 = self.stand_tilt[f];
-            let side = if f == 0 { 1.0 } else { -1.0 };
-            let th = &mut self.theta[f];
-            let ro = &mut self.rollover[f];
-            th.push(t0, th0, 0.0);
-            let (mut t_prev, mut th_prev, mut from_hs);
-            if f == lead {
-                let ta = t0 + 0.5 * tau;
-                let tha = th0 + 0.6 * lean_fwd;
-                th.push(ta, tha, 1.2 * lean_fwd / tau);
-                (t_prev, th_prev, from_hs) = (ta, tha, false);
-                ro.push(t0, 0.55, 0.0);
-                ro.push(to[0], 1.0, 0.0);
-            } else {
-                let tha = th0 + lean_fwd;
-                let m = 0.5 * (th_to[1] - tha) / (to[1] - to[0]);
-                th.push(to[0], tha, m);
-                (t_prev, th_prev, from_hs) = (to[0], tha, true);
-                ro.push(t0, 0.2, 0.0);
-                let sl = 0.7 / (to[1] - to[0]);
-                ro.push(to[0], 0.3, sl);
-                ro.push(to[1], 1.0, sl);
-            }
-            let ks: Vec<usize> = (0..n).filter(|&k| leg(k) == f).collect();
-            for (j, &k) in ks.iter().enumerate() {
-                // stance up to this toe-off
-                let s_dur = to[k] - t_prev;
-                let delta = th_to[k] - th_prev;
-                if from_hs {
-                    th.push(
-                        t_prev + 0.55 * s_dur,
-                        th_prev + 0.45 * delta,
-                        0.8 * delta / s_dur,
-                    );
-                }
-                let m_to = (1.8 * delta / s_dur).clamp(0.3, 3.0);
-                th.push(to[k], th_to[k], m_to);
-                // swing
-                let t_sw = sw[k];
-                let amp = amp_v * (0.5 + 0.5 * ((ahead[k] + behind[k]) / (2.0 * len)).min(1.2));
-                let th_pk = th_to[k] + 0.5 * m_to * 0.15 * t_sw;
-                let eps = 0.035 * amp;
-                let th_lo = th_hs[k] - eps;
-                th.push(to[k] + 0.15 * t_sw, th_pk, 0.0);
-                th.push(
-                    to[k] + 0.5 * t_sw,
-                    0.5 * (th_pk + th_lo),
-                    -1.5 * (th_pk - th_lo) / (0.7 * t_sw),
-                );
-                th.push(to[k] + 0.85 * t_sw, th_lo, 0.0);
-                th.push(hs[k], th_hs[k], 1.5 * eps / (0.15 * t_sw));
-                (t_prev, th_prev, from_hs) = (hs[k], th_hs[k], true);
-                // roll-over progress restarts at heel strike
-                let next = ks.get(j + 1).copied();
-                let s_after = next.map(|k2| to[k2] - hs[k]).unwrap_or(stance_nom);
-                ro.push(hs[k], 1.0, 0.0);
-                ro.push(hs[k], 0.0, 1.0 / s_after);
-                match next {
-                    Some(k2) => ro.push(to[k2], 1.0, 1.0 / s_after),
-                    None if k == n - 1 => {
-                        let rc = 0.3;
-                        ro.push(hs[k] + 2.0 * rc * stance_nom, rc, 0.0);
-                    }
-                    None => ro.push(hs[n - 1], 0.6, 0.2 / stance_nom),
-                }
-                // ankle path
-                let rel_b = (behind[k] / len).clamp(0.0, 1.2);
-                let t_ho = if k == 0 {
-                    to[0] - 0.55 * tau
-                } else if k == 1 {
-                    to[1] - 0.35 * stance_nom
-                } else {
-                    to[k] - 0.35 * (to[k] - hs[k - 2])
-                };
-                let t_hr = to[k] - t_ho;
-                let vx_to = 0.3 * (0.4 + 0.6 * rel_b);
-                let vz_to = 0.35 * (0.3 + 0.7 * rel_b);
-                let dx = (ahead[k] + behind[k]).max(0.05);
-                let rel_d = (dx / (2.0 * len)).min(1.3);
-                self.moves[f].push(FootMove {
-                    t_ho,
-                    t_to: to[k],
-                    t_hs: hs[k],
-                    x_r: (0.02 + 0.02 * rel_b).max(0.45 * vx_to * t_hr),
-                    h_r: (0.025 + 0.055 * rel_b).max(0.45 * vz_to * t_hr),
-                    vx_to,
-                    vz_to,
-                    dx,
-                    vx_hs: 0.08 * dx / t_sw,
-                    vz_hs: -0.15,
-                    lift: 0.03 + 0.04 * rel_d,
-                    impact: sp.impact_ms2
-                        * amp_v
-                        * (0.3 + 0.7 * rel_d.min(1.2))
-                        * rng.random_range(0.7..1.3),
-                    roll: side * rng.random_range(1.5f64..4.0).to_radians() * rel_d,
-                    yaw: side * rng.random_range(2.0f64..6.0).to_radians() * rel_d,
-                });
-            }
-            // back to quiet standing
-            let k_last = *ks.last().unwrap();
-            if k_last != n - 1 {
-                let th_pen = 0.3 * th_prev + 0.7 * (th0 + 5f64.to_radians() * amp_v);
-                th.push(
-                    hs[n - 1],
-                    th_pen,
-                    0.3 * (th_pen - th_prev) / (hs[n - 1] - t_prev),
-                );
-            }
-            th.push(t_end, th0, 0.0);
-            let b = &mut self.blend[f];
-            b.push(t0, 0.0, 0.0);
-            b.push(to[0], 1.0, 0.0);
-            b.push(hs[n - 1], 1.0, 0.0);
-            b.push(t_end, 0.0, 0.0);
+    /// One foot's shank angle, roll-over progress, blend and ankle path over the bout.
+    fn add_foot(&mut self, sp: &SubjectParams, rng: &mut ChaCha8Rng, b: &BoutPlan, f: usize) {
+        let (n, t0, lead, tau, lean_fwd, amp_v, len, stance_nom, t_end) = (
+            b.n,
+            b.t0,
+            b.lead,
+            b.tau,
+            b.lean_fwd,
+            b.amp_v,
+            b.len,
+            b.stance_nom,
+            b.t_end,
+        );
+        let (to, hs, sw, ahead, behind, th_to, th_hs) =
+            (&b.to, &b.hs, &b.sw, &b.ahead, &b.behind, &b.th_to, &b.th_hs);
+        let leg = |k: usize| b.leg(k);
+        let th0 = self.stand_tilt[f];
+        let side = if f == 0 { 1.0 } else { -1.0 };
+        let th = &mut self.theta[f];
+        let ro = &mut self.rollover[f];
+        th.push(t0, th0, 0.0);
+        let (mut t_prev, mut th_prev, mut from_hs);
+        if f == lead {
+            let ta = t0 + 0.5 * tau;
+            let tha = th0 + 0.6 * lean_fwd;
+            th.push(ta, tha, 1.2 * lean_fwd / tau);
+            (t_prev, th_prev, from_hs) = (ta, tha, false);
+            ro.push(t0, 0.55, 0.0);
+            ro.push(to[0], 1.0, 0.0);
+        } else {
+            let tha = th0 + lean_fwd;
+            let m = 0.5 * (th_to[1] - tha) / (to[1] - to[0]);
+            th.push(to[0], tha, m);
+            (t_prev, th_prev, from_hs) = (to[0], tha, true);
+            ro.push(t0, 0.2, 0.0);
+            let sl = 0.7 / (to[1] - to[0]);
+            ro.push(to[0], 0.3, sl);
+            ro.push(to[1], 1.0, sl);
         }
+        let ks: Vec<usize> = (0..n).filter(|&k| leg(k) == f).collect();
+        for (j, &k) in ks.iter().enumerate() {
+            // stance up to this toe-off
+            let s_dur = to[k] - t_prev;
+            let delta = th_to[k] - th_prev;
+            if from_hs {
+                th.push(
+                    t_prev + 0.55 * s_dur,
+                    th_prev + 0.45 * delta,
+                    0.8 * delta / s_dur,
+                );
+            }
+            let m_to = (1.8 * delta / s_dur).clamp(0.3, 3.0);
+            th.push(to[k], th_to[k], m_to);
+            // swing
+            let t_sw = sw[k];
+            let amp = amp_v * (0.5 + 0.5 * ((ahead[k] + behind[k]) / (2.0 * len)).min(1.2));
+            let th_pk = th_to[k] + 0.5 * m_to * 0.15 * t_sw;
+            let eps = 0.035 * amp;
+            let th_lo = th_hs[k] - eps;
+            th.push(to[k] + 0.15 * t_sw, th_pk, 0.0);
+            th.push(
+                to[k] + 0.5 * t_sw,
+                0.5 * (th_pk + th_lo),
+                -1.5 * (th_pk - th_lo) / (0.7 * t_sw),
+            );
+            th.push(to[k] + 0.85 * t_sw, th_lo, 0.0);
+            th.push(hs[k], th_hs[k], 1.5 * eps / (0.15 * t_sw));
+            (t_prev, th_prev, from_hs) = (hs[k], th_hs[k], true);
+            // roll-over progress restarts at heel strike
+            let next = ks.get(j + 1).copied();
+            let s_after = next.map(|k2| to[k2] - hs[k]).unwrap_or(stance_nom);
+            ro.push(hs[k], 1.0, 0.0);
+            ro.push(hs[k], 0.0, 1.0 / s_after);
+            match next {
+                Some(k2) => ro.push(to[k2], 1.0, 1.0 / s_after),
+                None if k == n - 1 => {
+                    let rc = 0.3;
+                    ro.push(hs[k] + 2.0 * rc * stance_nom, rc, 0.0);
+                }
+                None => ro.push(hs[n - 1], 0.6, 0.2 / stance_nom),
+            }
+            // ankle path
+            let rel_b = (behind[k] / len).clamp(0.0, 1.2);
+            let t_ho = if k == 0 {
+                to[0] - 0.55 * tau
+            } else if k == 1 {
+                to[1] - 0.35 * stance_nom
+            } else {
+                to[k] - 0.35 * (to[k] - hs[k - 2])
+            };
+            let t_hr = to[k] - t_ho;
+            let vx_to = 0.3 * (0.4 + 0.6 * rel_b);
+            let vz_to = 0.35 * (0.3 + 0.7 * rel_b);
+            let dx = (ahead[k] + behind[k]).max(0.05);
+            let rel_d = (dx / (2.0 * len)).min(1.3);
+            self.moves[f].push(FootMove {
+                t_ho,
+                t_to: to[k],
+                t_hs: hs[k],
+                x_r: (0.02 + 0.02 * rel_b).max(0.45 * vx_to * t_hr),
+                h_r: (0.025 + 0.055 * rel_b).max(0.45 * vz_to * t_hr),
+                vx_to,
+                vz_to,
+                dx,
+                vx_hs: 0.08 * dx / t_sw,
+                vz_hs: -0.15,
+                lift: 0.03 + 0.04 * rel_d,
+                impact: sp.impact_ms2
+                    * amp_v
+                    * (0.3 + 0.7 * rel_d.min(1.2))
+                    * rng.random_range(0.7..1.3),
+                roll: side * rng.random_range(1.5f64..4.0).to_radians() * rel_d,
+                yaw: side * rng.random_range(2.0f64..6.0).to_radians() * rel_d,
+            });
+        }
+        // back to quiet standing
+        let k_last = *ks.last().unwrap();
+        if k_last != n - 1 {
+            let th_pen = 0.3 * th_prev + 0.7 * (th0 + 5f64.to_radians() * amp_v);
+            th.push(
+                hs[n - 1],
+                th_pen,
+                0.3 * (th_pen - th_prev) / (hs[n - 1] - t_prev),
+            );
+        }
+        th.push(t_end, th0, 0.0);
+        let b = &mut self.blend[f];
+        b.push(t0, 0.0, 0.0);
+        b.push(to[0], 1.0, 0.0);
+        b.push(hs[n - 1], 1.0, 0.0);
+        b.push(t_end, 0.0, 0.0);
+    }
 
-        // --- shared channels ----------------------------------------------------------------
+    /// The lateral lean over the bout (the shared channels).
+    fn add_lean(&mut self, sp: &SubjectParams, rng: &mut ChaCha8Rng, b: &BoutPlan) {
+        let (n, t0, lead, trail, v, tau, t_end) = (b.n, b.t0, b.lead, b.trail, b.v, b.tau, b.t_end);
+        let (to, hs, sw) = (&b.to, &b.hs, &b.sw);
+        let leg = |k: usize| b.leg(k);
         let lat = |f: usize| if f == 0 { 1.0 } else { -1.0 };
         let a_lat = sp.lateral_lean_deg.to_radians() * (0.9 + 0.1 * v);
         self.lean.push(t0, 0.0, 0.0);
@@ -661,7 +767,23 @@ impl Walker {
             );
         }
         self.lean.push(t_end, 0.0, 0.0);
+    }
 
+    /// The left foot's share of the weight, and the next pause's stance.
+    fn add_weight_share(&mut self, rng: &mut ChaCha8Rng, b: &BoutPlan) {
+        let (n, t0, lead, trail, tau, pre_shift, ds_nom, t_end) = (
+            b.n,
+            b.t0,
+            b.lead,
+            b.trail,
+            b.tau,
+            b.pre_shift,
+            b.ds_nom,
+            b.t_end,
+        );
+        let (to, hs, ds) = (&b.to, &b.hs, &b.ds);
+        let leg = |k: usize| b.leg(k);
+        let lat = |f: usize| if f == 0 { 1.0 } else { -1.0 };
         // s_L when foot `f` carries everything
         let all_on = |f: usize| if f == 0 { 1.0 } else { 0.0 };
         let s0 = self.pause_share;
@@ -691,7 +813,12 @@ impl Walker {
                 sh.push(t_end.max(hs[k] + dur + 0.05), s_next, 0.0);
             }
         }
+    }
 
+    /// The dynamic load amplitude, the gait cycles and the activity over the bout.
+    fn add_load_and_activity(&mut self, sp: &SubjectParams, rng: &mut ChaCha8Rng, b: &BoutPlan) {
+        let (n, t0, v, ds_nom, t_end) = (b.n, b.t0, b.v, b.ds_nom, b.t_end);
+        let (to, hs, ds) = (&b.to, &b.hs, &b.ds);
         let a_s = sp.load_dyn * v.powf(1.2);
         self.dyn_amp.push(to[0], 0.0, 0.0);
         for (k, &t_hs) in hs.iter().enumerate().take(n - 1) {
@@ -711,7 +838,6 @@ impl Walker {
         self.activity.push(to[0], 1.0, 0.0);
         self.activity.push(hs[n - 1], 1.0, 0.0);
         self.activity.push(t_end, 0.0, 0.0);
-        t_end
     }
 
     /// Length of the trial, s.
