@@ -38,7 +38,7 @@ use exo_actuate::config::ActuatorConfig;
 use exo_actuate::controller::{BoardInput, Controller, Outputs};
 use exo_actuate::emulator::{Emulator, EmulatorConfig, EmulatorHandle, Faults};
 use exo_actuate::failsafe::{self, FailSafe};
-use exo_actuate::link::{self, BoardWriter, LinkShared};
+use exo_actuate::link::{self, BoardWriter, LinkShared, ReaderStats};
 use exo_actuate::scheduler::{DROP_REASON_NAMES, safe_reason};
 use exo_shared::bus::{Bus, BusError, Pub};
 use exo_shared::payload::{ActuatorEvent, AssistCommand};
@@ -230,27 +230,157 @@ fn open_board(args: &Args, cfg: &ActuatorConfig) -> Result<(Option<EmulatorHandl
     Ok((Some(handle), path))
 }
 
-/// Hands what the reader thread recorded to the controller: the ACKs it waits for and each new
-/// STATUS.
-fn feed_board(
-    ctl: &mut Controller<BoardWriter<TTYPort>>,
-    shared: &LinkShared,
-    last_status: &mut u64,
-    out: &mut BusOutputs,
-) {
-    let now = clock::now_ns();
-    for seq in ctl.awaited_acks().into_iter().flatten() {
-        if let Some(status) = shared.ack_status(seq) {
-            let rx_no = shared.ack_rx_no(seq);
-            ctl.on_board(now, BoardInput::Ack { seq, status, rx_no }, out);
+/// What the control loop drives: the controller with its board link, the link's shared state
+/// (what the reader thread records) and the controller's bus outputs.
+struct Drive {
+    ctl: Controller<BoardWriter<TTYPort>>,
+    shared: Arc<LinkShared>,
+    out: BusOutputs,
+    /// The reader's STATUS count last handed to the controller.
+    last_status: u64,
+}
+
+impl Drive {
+    /// Hands what the reader thread recorded to the controller: the ACKs it waits for and each
+    /// new STATUS.
+    fn feed_board(&mut self) {
+        let now = clock::now_ns();
+        for seq in self.ctl.awaited_acks().into_iter().flatten() {
+            if let Some(status) = self.shared.ack_status(seq) {
+                let rx_no = self.shared.ack_rx_no(seq);
+                self.ctl
+                    .on_board(now, BoardInput::Ack { seq, status, rx_no }, &mut self.out);
+            }
+        }
+        let n = self.shared.status_count();
+        if n != self.last_status
+            && let Some(st) = self.shared.board_status()
+        {
+            self.last_status = n;
+            self.ctl
+                .on_board(now, BoardInput::Status(st), &mut self.out);
         }
     }
-    let n = shared.status_count();
-    if n != *last_status
-        && let Some(st) = shared.board_status()
-    {
-        *last_status = n;
-        ctl.on_board(now, BoardInput::Status(st), out);
+
+    /// Zero torque first, then the limits: the board must confirm CONFIG (within
+    /// [`CONFIG_ACK_TIMEOUT`]); then a few quick clock round trips so that board times map onto
+    /// the host clock from the start. Returns when CONFIG was acknowledged.
+    fn handshake(&mut self, path: &str) -> Result<u64> {
+        self.ctl.start(clock::now_ns(), &mut self.out);
+        let deadline = clock::now_ns() + CONFIG_ACK_TIMEOUT.as_nanos() as u64;
+        while !self.ctl.board_configured() {
+            self.feed_board();
+            self.ctl.poll(clock::now_ns(), &mut self.out)?;
+            if self.ctl.board_configured() {
+                break;
+            }
+            if clock::now_ns() >= deadline {
+                bail!(
+                    "the board at {path} did not acknowledge CONFIG within {} ms (wrong device \
+                     or baud rate?)",
+                    CONFIG_ACK_TIMEOUT.as_millis()
+                );
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        let t_configured = clock::now_ns();
+        for _ in 0..3 {
+            self.ctl
+                .time_round_trip()
+                .context("sending TIME to the board")?;
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        Ok(t_configured)
+    }
+
+    /// Motors to zero, whatever ended the loop: STOP retried until the board acknowledges it
+    /// (then the fail-safe is disarmed) or [`STOP_ACK_TIMEOUT`] passes.
+    fn final_stop(&mut self, failsafe: &mut FailSafe) {
+        self.ctl.shutdown(clock::now_ns(), &mut self.out);
+        let deadline = clock::now_ns() + STOP_ACK_TIMEOUT.as_nanos() as u64;
+        loop {
+            self.feed_board();
+            if !self.ctl.stop_pending() {
+                tracing::info!("the board acknowledged the final STOP");
+                failsafe.disarm();
+                return;
+            }
+            if clock::now_ns() >= deadline {
+                tracing::warn!(
+                    "no acknowledgement of the final STOP within {} ms",
+                    STOP_ACK_TIMEOUT.as_millis()
+                );
+                return;
+            }
+            let _ = self.ctl.poll(clock::now_ns(), &mut self.out);
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+
+    /// The actuator's and the board link's summaries (one log line each).
+    fn log_summary(&self, board: &ReaderStats, predictors_died: u64) {
+        let (ctl, shared, out) = (&self.ctl, &self.shared, &self.out);
+        let c = ctl.counters();
+        let k = ctl.controller_counters();
+        let dropped: Vec<String> = c
+            .dropped
+            .iter()
+            .enumerate()
+            .filter(|(_, n)| **n > 0)
+            .map(|(i, n)| format!("{}={n}", DROP_REASON_NAMES[i]))
+            .collect();
+        let safe: Vec<String> = c
+            .safe_entries
+            .iter()
+            .enumerate()
+            .filter(|(_, n)| **n > 0)
+            .map(|(i, n)| format!("{}={n}", safe_reason::NAMES[i]))
+            .collect();
+        let w = ctl.link().stats();
+        tracing::info!(
+            predictions = c.predictions,
+            duplicates = c.duplicates,
+            late_arrivals = c.late_arrivals,
+            out_of_order = c.out_of_order,
+            shadow_ignored = c.shadow_ignored,
+            standby = c.standby,
+            standby_taken = c.standby_taken,
+            failovers = c.failovers,
+            stale = c.stale,
+            future = c.future,
+            swing_onsets = c.swing_onsets,
+            assists_sent = c.sent,
+            late = c.late,
+            dropped = c.dropped_total(),
+            dropped_by_reason = %dropped.join(","),
+            safe_state_entries = %safe.join(","),
+            resumes = c.resumes,
+            stops = c.stops,
+            predictors_died,
+            "actuator summary"
+        );
+        tracing::info!(
+            frames_written = w.frames,
+            write_errors = k.write_errors,
+            publish_errors = out.errors,
+            stops_written = k.stops_written,
+            stop_retries = k.stop_retries,
+            stops_acked = k.stops_acked,
+            configs = k.configs_written,
+            board_resets = k.board_resets,
+            board_faults = k.board_faults,
+            acks = board.acks,
+            nacks = board.nacks,
+            started = board.started,
+            done = board.done,
+            status_frames = board.status,
+            dropped_bytes = board.decoder.dropped_bytes,
+            bad_frames = board.decoder.bad_frames(),
+            clock_offset_ns = shared.clock_offset().map_or(0, |o| o.0),
+            clock_rtt_us = shared.clock_offset().map_or(0, |o| o.1 / 1_000),
+            measured_t_dr_ms = shared.measured_t_dr_ns().map_or(0.0, |t| t as f64 / 1e6),
+            "board link summary"
+        );
     }
 }
 
@@ -300,7 +430,7 @@ fn run(args: Args) -> Result<()> {
     // The supervisor's control state (e-stop from exo-ctl or the console); the one kept in the
     // service's history may predate this process (see Controller::on_control).
     let control = bus.subscriber_with_history(&topics::CONTROL, 1)?;
-    let mut out = BusOutputs {
+    let out = BusOutputs {
         commands: bus.publisher(&topics::COMMANDS)?,
         events: bus.publisher(&topics::ACTUATOR_EVENTS)?,
         errors: 0,
@@ -311,32 +441,13 @@ fn run(args: Args) -> Result<()> {
     .context("starting the board reader")?;
 
     let t_bus = clock::now_ns();
-    let mut ctl = Controller::new(&cfg, BoardWriter::new(port, shared.clone()), start_ns)?;
-    let mut last_status = 0u64;
-    // Zero torque first, then the limits; the board must confirm CONFIG before we are ready.
-    ctl.start(clock::now_ns(), &mut out);
-    let deadline = clock::now_ns() + CONFIG_ACK_TIMEOUT.as_nanos() as u64;
-    while !ctl.board_configured() {
-        feed_board(&mut ctl, &shared, &mut last_status, &mut out);
-        ctl.poll(clock::now_ns(), &mut out)?;
-        if ctl.board_configured() {
-            break;
-        }
-        if clock::now_ns() >= deadline {
-            bail!(
-                "the board at {path} did not acknowledge CONFIG within {} ms (wrong device or \
-                 baud rate?)",
-                CONFIG_ACK_TIMEOUT.as_millis()
-            );
-        }
-        std::thread::sleep(Duration::from_millis(1));
-    }
-    let t_configured = clock::now_ns();
-    // A few quick round trips so that board times map onto the host clock from the start.
-    for _ in 0..3 {
-        ctl.time_round_trip().context("sending TIME to the board")?;
-        std::thread::sleep(Duration::from_millis(2));
-    }
+    let mut drive = Drive {
+        ctl: Controller::new(&cfg, BoardWriter::new(port, shared.clone()), start_ns)?,
+        shared: shared.clone(),
+        out,
+        last_status: 0,
+    };
+    let t_configured = drive.handshake(&path)?;
 
     let ws = exo_shared::bus::waitset()?;
     let guard = ws
@@ -369,19 +480,22 @@ fn run(args: Args) -> Result<()> {
             break Ok(());
         }
         if estop_requested.swap(false, Ordering::Relaxed) {
-            ctl.local_estop(clock::now_ns(), &mut out);
+            drive.ctl.local_estop(clock::now_ns(), &mut drive.out);
         }
         if estop_clear.swap(false, Ordering::Relaxed) {
-            ctl.local_clear();
+            drive.ctl.local_clear();
         }
         if cfg.adapt_t_dr
             && let Some(t) = shared.measured_t_dr_ns()
         {
-            ctl.set_measured_t_dr_ns(t);
+            drive.ctl.set_measured_t_dr_ns(t);
         }
 
         let now = clock::now_ns();
-        let deadline = ctl.next_deadline().min(now + MAX_WAIT.as_nanos() as u64);
+        let deadline = drive
+            .ctl
+            .next_deadline()
+            .min(now + MAX_WAIT.as_nanos() as u64);
         if deadline > now {
             let remaining = deadline - now;
             if remaining > EPOLL_GRANULARITY_NS {
@@ -407,14 +521,15 @@ fn run(args: Args) -> Result<()> {
 
         // The board first (a reset or fault blocks what follows), then control (an e-stop wins
         // over anything that arrived with it), then predictions.
-        feed_board(&mut ctl, &shared, &mut last_status, &mut out);
-        if let Err(e) = control.drain(|c| ctl.on_control(clock::now_ns(), c, &mut out)) {
+        drive.feed_board();
+        if let Err(e) = control.drain(|c| drive.ctl.on_control(clock::now_ns(), c, &mut drive.out))
+        {
             break Err(anyhow::Error::new(e).context("receiving the control state"));
         }
         match predictions.drain(|p| {
             let t_in = clock::now_ns();
             tracing::trace!(frame = p.frame_index, events = p.events, "prediction");
-            ctl.on_prediction(t_in, p, &mut out);
+            drive.ctl.on_prediction(t_in, p, &mut drive.out);
         }) {
             Ok(d) if d.publishers_died > 0 => {
                 predictors_died += d.publishers_died;
@@ -423,7 +538,7 @@ fn run(args: Args) -> Result<()> {
             Ok(_) => {}
             Err(e) => break Err(anyhow::Error::new(e).context("receiving predictions")),
         }
-        if let Err(e) = ctl.poll(clock::now_ns(), &mut out) {
+        if let Err(e) = drive.ctl.poll(clock::now_ns(), &mut drive.out) {
             break Err(anyhow::Error::new(e).context(format!("the board at {path}")));
         }
         if !reader.is_running() {
@@ -431,93 +546,14 @@ fn run(args: Args) -> Result<()> {
         }
     };
 
-    // Motors to zero before anything else, whatever ended the loop; retried until the board
-    // acknowledges it.
-    ctl.shutdown(clock::now_ns(), &mut out);
-    let deadline = clock::now_ns() + STOP_ACK_TIMEOUT.as_nanos() as u64;
-    loop {
-        feed_board(&mut ctl, &shared, &mut last_status, &mut out);
-        if !ctl.stop_pending() {
-            tracing::info!("the board acknowledged the final STOP");
-            failsafe.disarm();
-            break;
-        }
-        if clock::now_ns() >= deadline {
-            tracing::warn!(
-                "no acknowledgement of the final STOP within {} ms",
-                STOP_ACK_TIMEOUT.as_millis()
-            );
-            break;
-        }
-        let _ = ctl.poll(clock::now_ns(), &mut out);
-        std::thread::sleep(Duration::from_millis(1));
-    }
+    // Motors to zero before anything else, whatever ended the loop.
+    drive.final_stop(&mut failsafe);
     let board = reader.stop().unwrap_or_default();
     // The fail-safe's STOP (if the final one was not acknowledged) goes out while the board
     // (an emulated one) still listens.
     drop(failsafe);
     drop(emulator);
 
-    let c = ctl.counters();
-    let k = ctl.controller_counters();
-    let dropped: Vec<String> = c
-        .dropped
-        .iter()
-        .enumerate()
-        .filter(|(_, n)| **n > 0)
-        .map(|(i, n)| format!("{}={n}", DROP_REASON_NAMES[i]))
-        .collect();
-    let safe: Vec<String> = c
-        .safe_entries
-        .iter()
-        .enumerate()
-        .filter(|(_, n)| **n > 0)
-        .map(|(i, n)| format!("{}={n}", safe_reason::NAMES[i]))
-        .collect();
-    let w = ctl.link().stats();
-    tracing::info!(
-        predictions = c.predictions,
-        duplicates = c.duplicates,
-        late_arrivals = c.late_arrivals,
-        out_of_order = c.out_of_order,
-        shadow_ignored = c.shadow_ignored,
-        standby = c.standby,
-        standby_taken = c.standby_taken,
-        failovers = c.failovers,
-        stale = c.stale,
-        future = c.future,
-        swing_onsets = c.swing_onsets,
-        assists_sent = c.sent,
-        late = c.late,
-        dropped = c.dropped_total(),
-        dropped_by_reason = %dropped.join(","),
-        safe_state_entries = %safe.join(","),
-        resumes = c.resumes,
-        stops = c.stops,
-        predictors_died,
-        "actuator summary"
-    );
-    tracing::info!(
-        frames_written = w.frames,
-        write_errors = k.write_errors,
-        publish_errors = out.errors,
-        stops_written = k.stops_written,
-        stop_retries = k.stop_retries,
-        stops_acked = k.stops_acked,
-        configs = k.configs_written,
-        board_resets = k.board_resets,
-        board_faults = k.board_faults,
-        acks = board.acks,
-        nacks = board.nacks,
-        started = board.started,
-        done = board.done,
-        status_frames = board.status,
-        dropped_bytes = board.decoder.dropped_bytes,
-        bad_frames = board.decoder.bad_frames(),
-        clock_offset_ns = shared.clock_offset().map_or(0, |o| o.0),
-        clock_rtt_us = shared.clock_offset().map_or(0, |o| o.1 / 1_000),
-        measured_t_dr_ms = shared.measured_t_dr_ns().map_or(0.0, |t| t as f64 / 1e6),
-        "board link summary"
-    );
+    drive.log_summary(&board, predictors_died);
     result
 }
