@@ -3,37 +3,10 @@
 //! columns dropped, NaN, inf, huge numbers) either loads with finite values and increasing time,
 //! or gives an error that names the file and, for a bad cell, its line and column.
 
-use std::path::{Path, PathBuf};
-
 use exo_shared::dataset::{DatasetError, Trial, read_trial, write_trial};
 use exo_shared::payload::{FEET, IMU_CHANNELS, MAX_CELLS, MAX_IMUS, cell};
+use exo_testkit::temp_dir;
 use proptest::prelude::*;
-
-fn config() -> ProptestConfig {
-    ProptestConfig {
-        cases: std::env::var("PROPTEST_CASES")
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(256),
-        ..ProptestConfig::default()
-    }
-}
-
-fn temp_file(tag: &str) -> PathBuf {
-    use std::sync::atomic::{AtomicU32, Ordering};
-    static N: AtomicU32 = AtomicU32::new(0);
-    let d = std::env::temp_dir().join(format!(
-        "exo-prop-dataset-{}-{tag}-{}",
-        std::process::id(),
-        N.fetch_add(1, Ordering::SeqCst)
-    ));
-    std::fs::create_dir_all(&d).unwrap();
-    d.join("t01.csv")
-}
-
-fn cleanup(p: &Path) {
-    let _ = std::fs::remove_dir_all(p.parent().unwrap());
-}
 
 /// A force mask: per foot nothing, or the toe plus any other cells.
 fn force_mask() -> impl Strategy<Value = u32> {
@@ -135,14 +108,14 @@ const HUGE: [&str; 3] = ["1e39", "-1e300", "3.5e38"];
 /// infinite IMU or force value instead of being refused.
 #[test]
 fn huge_value_beyond_f32_was_read_as_infinity() {
-    let p = temp_file("huge");
+    let dir = temp_dir("prop-dataset-huge");
+    let p = dir.join("t01.csv");
     std::fs::write(
         &p,
         "t,a_acc_x,a_acc_y,a_acc_z,a_gyr_x,a_gyr_y,a_gyr_z,left_toe\n0.00,0,0,9.8,0,0,0,10\n0.01,0,0,9.8,0,0,0,1e39\n",
     )
     .unwrap();
     let e = read_trial(&p).unwrap_err().to_string();
-    cleanup(&p);
     assert!(
         e.contains("t01.csv: line 3, column 8 (left_toe)") && e.contains("f32"),
         "{e}"
@@ -153,7 +126,8 @@ fn huge_value_beyond_f32_was_read_as_infinity() {
 /// line.
 #[test]
 fn invalid_utf8_error_had_no_line() {
-    let p = temp_file("utf8reg");
+    let dir = temp_dir("prop-dataset-utf8reg");
+    let p = dir.join("t01.csv");
     let mut bytes =
         b"t,a_acc_x,a_acc_y,a_acc_z,a_gyr_x,a_gyr_y,a_gyr_z\n0.00,0,0,9.8,0,0,0\n0.01,0,0,9.8,0,0,0\n"
             .to_vec();
@@ -161,19 +135,17 @@ fn invalid_utf8_error_had_no_line() {
     bytes[k] = 0xFF;
     std::fs::write(&p, &bytes).unwrap();
     let e = read_trial(&p).unwrap_err().to_string();
-    cleanup(&p);
     assert!(e.contains("t01.csv: line 3:") && e.contains("UTF-8"), "{e}");
 }
 
 proptest! {
-    #![proptest_config(config())]
 
     #[test]
     fn write_then_read_gives_the_same_trial(tr in trial()) {
-        let p = temp_file("rt");
+        let dir = temp_dir("prop-dataset-rt");
+        let p = dir.join("t01.csv");
         write_trial(&p, &tr).unwrap();
         let back = read_trial(&p).unwrap();
-        cleanup(&p);
         prop_assert_eq!(&back.name, &tr.name);
         prop_assert_eq!(&back.sites, &tr.sites);
         prop_assert_eq!(back.force_mask, tr.force_mask);
@@ -204,7 +176,8 @@ proptest! {
         huge in proptest::sample::select(&HUGE[..]),
         use_huge in any::<bool>(),
     ) {
-        let p = temp_file("cell");
+        let dir = temp_dir("prop-dataset-cell");
+        let p = dir.join("t01.csv");
         write_trial(&p, &tr).unwrap();
         let text = std::fs::read_to_string(&p).unwrap();
         let mut lines: Vec<Vec<String>> =
@@ -222,7 +195,6 @@ proptest! {
         let text: String = lines.iter().map(|l| l.join(",") + "\n").collect();
         std::fs::write(&p, &text).unwrap();
         let r = read_trial(&p);
-        cleanup(&p);
         match r {
             Err(e @ DatasetError::Value { .. }) => {
                 let msg = e.to_string();
@@ -246,7 +218,8 @@ proptest! {
         tr in trial(),
         ops in proptest::collection::vec((0u8..5, any::<usize>(), any::<usize>(), "[-+.eE0-9a-zA-Z, ]{0,6}"), 1..5),
     ) {
-        let p = temp_file("mut");
+        let dir = temp_dir("prop-dataset-mut");
+        let p = dir.join("t01.csv");
         write_trial(&p, &tr).unwrap();
         let mut text = std::fs::read_to_string(&p).unwrap();
         for (op, a, b, s) in &ops {
@@ -316,7 +289,6 @@ proptest! {
         }
         std::fs::write(&p, &text).unwrap();
         let r = read_trial(&p);
-        cleanup(&p);
         match r {
             Ok(t) => sane(&t)?,
             Err(e) => {
@@ -341,7 +313,8 @@ proptest! {
 
     #[test]
     fn a_byte_that_is_not_utf8_is_named_by_line(tr in trial(), at in any::<usize>(), byte in 0x80u8..=0xFF) {
-        let p = temp_file("utf8");
+        let dir = temp_dir("prop-dataset-utf8");
+        let p = dir.join("t01.csv");
         write_trial(&p, &tr).unwrap();
         let mut bytes = std::fs::read(&p).unwrap();
         let header_end = bytes.iter().position(|&b| b == b'\n').unwrap() + 1;
@@ -355,7 +328,6 @@ proptest! {
         }
         std::fs::write(&p, &bytes).unwrap();
         let r = read_trial(&p);
-        cleanup(&p);
         let msg = r.expect_err("invalid UTF-8 is refused").to_string();
         prop_assert!(msg.contains("t01.csv") && msg.contains(&format!("line {line}")), "{}", msg);
     }

@@ -12,16 +12,6 @@ use exo_shared::recording::{
 };
 use proptest::prelude::*;
 
-fn config() -> ProptestConfig {
-    ProptestConfig {
-        cases: std::env::var("PROPTEST_CASES")
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(256),
-        ..ProptestConfig::default()
-    }
-}
-
 const SIZE: usize = core::mem::size_of::<ImuSample>();
 /// A record and its checksum.
 const STRIDE: usize = SIZE + CRC_LEN;
@@ -72,7 +62,6 @@ fn cleanup(p: &std::path::Path) {
 }
 
 proptest! {
-    #![proptest_config(config())]
 
     #[test]
     fn written_records_read_back(recs in records()) {

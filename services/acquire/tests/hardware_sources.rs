@@ -2,53 +2,17 @@
 //! a replayed BLE payload stream (WT901 and NUS insole) and a loadsol export. Each test runs
 //! the real binary on its own bus prefix, subscribes to the raw topics and checks what arrives.
 
-use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::Duration;
 
 use exo_acquire::hw::ble::{nus, replay, wt901};
 use exo_shared::bus::{Bus, Sub};
 use exo_shared::payload::{ImuSample, PlantarSample, cell, flags};
 use exo_shared::{clock, topics};
-
-static COUNTER: AtomicU32 = AtomicU32::new(0);
+use exo_testkit::{BusPrefix, temp_dir};
 
 /// Longest a test waits for the binary (it stops by itself well before).
 const PATIENCE_NS: u64 = 25_000_000_000;
-
-fn unique_prefix() -> String {
-    let n = COUNTER.fetch_add(1, Ordering::SeqCst);
-    format!("ah{:06x}{:03x}_", std::process::id() & 0xff_ffff, n & 0xfff)
-}
-
-fn temp_file(prefix: &str, name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("exo-acquire-hw-{prefix}"));
-    std::fs::create_dir_all(&d).unwrap();
-    d.join(name)
-}
-
-fn remove_bus_files(prefix: &str) {
-    fn walk(dir: &Path, prefix: &str) {
-        let Ok(rd) = std::fs::read_dir(dir) else {
-            return;
-        };
-        for e in rd.flatten() {
-            let p = e.path();
-            if e.file_name().to_string_lossy().starts_with(prefix) {
-                if p.is_dir() {
-                    let _ = std::fs::remove_dir_all(&p);
-                } else {
-                    let _ = std::fs::remove_file(&p);
-                }
-            } else if p.is_dir() {
-                walk(&p, prefix);
-            }
-        }
-    }
-    walk(Path::new("/dev/shm"), prefix);
-    walk(Path::new("/tmp/iceoryx2"), prefix);
-}
 
 struct Run {
     imu: Vec<ImuSample>,
@@ -59,15 +23,16 @@ struct Run {
 
 /// Subscribes on a fresh prefix, runs `exo-acquire args`, drains both topics until it exits.
 fn run_acquire(args: &[&str]) -> Run {
-    let prefix = unique_prefix();
+    let prefix = BusPrefix::new();
+    let dir = temp_dir("acquire-hw");
     let bus = Bus::open_with_prefix("hw-test", &prefix).unwrap();
     let imu: Sub<ImuSample> = bus.subscriber(&topics::IMU).unwrap();
     let plantar: Sub<PlantarSample> = bus.subscriber(&topics::PLANTAR).unwrap();
-    let log = temp_file(&prefix, "acquire.log");
+    let log = dir.join("acquire.log");
     let out = std::fs::File::create(&log).unwrap();
     let mut child: Child = Command::new(env!("CARGO_BIN_EXE_exo-acquire"))
         .args(args)
-        .env("EXO_BUS_PREFIX", &prefix)
+        .env("EXO_BUS_PREFIX", prefix.as_str())
         .env("RUST_LOG", "info")
         .env("NO_COLOR", "1")
         .stdin(Stdio::null())
@@ -93,9 +58,7 @@ fn run_acquire(args: &[&str]) -> Run {
     imu.drain(|s| got_imu.push(*s)).unwrap();
     plantar.drain(|s| got_plantar.push(*s)).unwrap();
     drop((imu, plantar, bus));
-    remove_bus_files(&prefix);
     let text = std::fs::read_to_string(&log).unwrap_or_default();
-    let _ = std::fs::remove_dir_all(log.parent().unwrap());
     Run {
         imu: got_imu,
         plantar: got_plantar,
@@ -150,8 +113,8 @@ fn emulated_tsnd151_pair_streams_through_the_real_driver() {
 
 #[test]
 fn replayed_wt901_stream_decodes_to_the_exact_values_sent() {
-    let prefix = unique_prefix();
-    let file = temp_file(&prefix, "wt901.txt");
+    let dir = temp_dir("acquire-hw");
+    let file = dir.join("wt901.txt");
     let mut text = String::from("# exo-ble-replay v1\n");
     let mut sent: [Vec<[i16; 9]>; 2] = [Vec::new(), Vec::new()];
     for i in 0..120i16 {
@@ -191,7 +154,6 @@ fn replayed_wt901_stream_decodes_to_the_exact_values_sent() {
         "--speed",
         "4",
     ]);
-    let _ = std::fs::remove_dir_all(file.parent().unwrap());
     assert!(r.success, "exo-acquire failed:\n{}", r.log);
     for side in 0..2u32 {
         let got: Vec<&ImuSample> = r.imu.iter().filter(|s| s.sensor == side).collect();
@@ -221,8 +183,8 @@ fn replayed_wt901_stream_decodes_to_the_exact_values_sent() {
 
 #[test]
 fn replayed_nus_insole_stream_decodes_to_the_exact_forces_sent() {
-    let prefix = unique_prefix();
-    let file = temp_file(&prefix, "nus.txt");
+    let dir = temp_dir("acquire-hw");
+    let file = dir.join("nus.txt");
     let mut text = String::new();
     let mut expect = Vec::new();
     let mut t = 0u64;
@@ -265,7 +227,6 @@ fn replayed_nus_insole_stream_decodes_to_the_exact_forces_sent() {
         "--speed",
         "4",
     ]);
-    let _ = std::fs::remove_dir_all(file.parent().unwrap());
     assert!(r.success, "exo-acquire failed:\n{}", r.log);
     assert!(r.imu.is_empty());
     assert_eq!(r.plantar.len(), expect.len(), "{}", r.log);
@@ -291,8 +252,8 @@ fn replayed_nus_insole_stream_decodes_to_the_exact_forces_sent() {
 
 #[test]
 fn loadsol_export_replays_as_plantar_samples() {
-    let prefix = unique_prefix();
-    let file = temp_file(&prefix, "export.txt");
+    let dir = temp_dir("acquire-hw");
+    let file = dir.join("export.txt");
     let mut text = String::from(
         "loadapp_2024_01_17_14_48_48_148.loadflux\ncomment walk\n\
 \tX-L::heel\tX-L::medial\tX-L::lateral\tX-L\t\tY-R::lateral\tY-R::medial\tY-R::heel\tY-R\t\n\
@@ -321,7 +282,6 @@ Time[secs]\tForce[N]\tForce[N]\tForce[N]\tForce[N]\tTime[secs]\tForce[N]\tForce[
         "--speed",
         "4",
     ]);
-    let _ = std::fs::remove_dir_all(file.parent().unwrap());
     assert!(r.success, "exo-acquire failed:\n{}", r.log);
     let left: Vec<&PlantarSample> = r.plantar.iter().filter(|p| p.foot == 0).collect();
     let right: Vec<&PlantarSample> = r.plantar.iter().filter(|p| p.foot == 1).collect();

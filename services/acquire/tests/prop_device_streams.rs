@@ -10,16 +10,6 @@ use exo_acquire::hw::fuzzing::TARGETS;
 use exo_acquire::hw::tsnd::protocol::{AgsEvent, Decoder, DecoderStats, Direction, Reply};
 use proptest::prelude::*;
 
-fn config() -> ProptestConfig {
-    ProptestConfig {
-        cases: std::env::var("PROPTEST_CASES")
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(256),
-        ..ProptestConfig::default()
-    }
-}
-
 const I24: std::ops::RangeInclusive<i32> = -(1 << 23)..=(1 << 23) - 1;
 
 fn ags() -> impl Strategy<Value = AgsEvent> {
@@ -94,7 +84,6 @@ fn subsequence<T: PartialEq>(frames: &[T], sent: &[T]) -> bool {
 }
 
 proptest! {
-    #![proptest_config(config())]
 
     #[test]
     fn arbitrary_bytes_pass_every_harness(data in proptest::collection::vec(any::<u8>(), 0..400)) {

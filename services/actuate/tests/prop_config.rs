@@ -6,16 +6,6 @@
 use exo_actuate::config::{ActuatorConfig, ConfigError, HARD_MAX_DURATION_MS, HARD_MAX_T_DR_MS};
 use proptest::prelude::*;
 
-fn config() -> ProptestConfig {
-    ProptestConfig {
-        cases: std::env::var("PROPTEST_CASES")
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(256),
-        ..ProptestConfig::default()
-    }
-}
-
 const U32_FIELDS: [&str; 12] = [
     "t_dr_ms",
     "late_tolerance_ms",
@@ -112,7 +102,6 @@ fn toml_float(v: f32) -> String {
 }
 
 proptest! {
-    #![proptest_config(config())]
 
     #[test]
     fn random_values_load_only_when_valid_and_errors_name_the_field(

@@ -11,16 +11,6 @@ use exo_actuate::protocol::{
 };
 use proptest::prelude::*;
 
-fn config() -> ProptestConfig {
-    ProptestConfig {
-        cases: std::env::var("PROPTEST_CASES")
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(256),
-        ..ProptestConfig::default()
-    }
-}
-
 fn message() -> impl Strategy<Value = Message> {
     prop_oneof![
         (
@@ -126,7 +116,6 @@ fn decode(data: &[u8], cuts: &[usize]) -> (Vec<Decoded>, DecoderStats, usize) {
 }
 
 proptest! {
-    #![proptest_config(config())]
 
     #[test]
     fn arbitrary_bytes_never_panic_and_chunking_does_not_matter(

@@ -17,31 +17,9 @@ use exo_shared::payload::{
     role, stop_cause,
 };
 use exo_shared::{clock, ready, topics};
+use exo_testkit::{BusPrefix, temp_dir, unique_prefix};
 
 const WAIT: Duration = Duration::from_secs(20);
-
-fn unique_prefix() -> String {
-    format!("t{:08x}_", rand::random::<u32>())
-}
-
-/// Removes the files of a test's bus prefix on drop (iceoryx2 keeps a management segment per
-/// prefix after the last node is gone). Declare it before the service so it drops after it.
-struct BusFiles(String);
-
-impl Drop for BusFiles {
-    fn drop(&mut self) {
-        for dir in ["/dev/shm", "/tmp/iceoryx2/services", "/tmp/iceoryx2/nodes"] {
-            let Ok(rd) = std::fs::read_dir(dir) else {
-                continue;
-            };
-            for e in rd.flatten() {
-                if e.file_name().to_string_lossy().starts_with(&self.0) {
-                    let _ = std::fs::remove_file(e.path());
-                }
-            }
-        }
-    }
-}
 
 /// A running `exo-actuate`; killed and reaped on drop if still alive.
 struct Service {
@@ -238,8 +216,7 @@ fn help_works() {
 
 #[test]
 fn bad_configuration_is_refused_with_the_field_name() {
-    let dir = std::env::temp_dir().join(format!("exo-actuate-{}", unique_prefix()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = temp_dir("actuate");
     let path = dir.join("bad.toml");
     std::fs::write(&path, "intensity = 3.0\n").unwrap();
     let out = Command::new(env!("CARGO_BIN_EXE_exo-actuate"))
@@ -248,7 +225,6 @@ fn bad_configuration_is_refused_with_the_field_name() {
         .env(exo_shared::bus::PREFIX_ENV, unique_prefix())
         .output()
         .unwrap();
-    let _ = std::fs::remove_dir_all(&dir);
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("intensity"), "{err}");
@@ -256,8 +232,7 @@ fn bad_configuration_is_refused_with_the_field_name() {
 
 #[test]
 fn the_emulated_board_takes_its_settings_from_the_config_file() {
-    let dir = std::env::temp_dir().join(format!("exo-actuate-{}", unique_prefix()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = temp_dir("actuate");
     let path = dir.join("board.toml");
     // STATUS at 50 Hz instead of 10 Hz, and garbage before every second frame to the host.
     std::fs::write(
@@ -265,14 +240,12 @@ fn the_emulated_board_takes_its_settings_from_the_config_file() {
         "[emulated_board]\nstatus_interval_ms = 20\ntx_garbage_every = 2\n",
     )
     .unwrap();
-    let prefix = unique_prefix();
-    let _files = BusFiles(prefix.clone());
+    let prefix = BusPrefix::new();
     let mut svc = Service::start(&prefix, &["--config", path.to_str().unwrap()]);
     std::thread::sleep(Duration::from_millis(1500));
     svc.signal(libc::SIGTERM);
     let status = svc.wait();
     let log = svc.stderr();
-    let _ = std::fs::remove_dir_all(&dir);
     assert!(status.success(), "exit {status:?}; stderr:\n{log}");
     let summary = log
         .lines()
@@ -291,7 +264,6 @@ fn the_emulated_board_takes_its_settings_from_the_config_file() {
     assert!(log.contains("tx_garbage_every: 2"), "{log}");
 
     // A bad value in the table is named with its table.
-    std::fs::create_dir_all(&dir).unwrap();
     std::fs::write(&path, "[emulated_board]\nstatus_interval_ms = 0\n").unwrap();
     let out = Command::new(env!("CARGO_BIN_EXE_exo-actuate"))
         .arg("--config")
@@ -299,7 +271,6 @@ fn the_emulated_board_takes_its_settings_from_the_config_file() {
         .env(exo_shared::bus::PREFIX_ENV, unique_prefix())
         .output()
         .unwrap();
-    let _ = std::fs::remove_dir_all(&dir);
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("emulated_board.status_interval_ms"), "{err}");
@@ -307,8 +278,7 @@ fn the_emulated_board_takes_its_settings_from_the_config_file() {
 
 #[test]
 fn sigterm_sends_stop_and_exits_zero() {
-    let prefix = unique_prefix();
-    let _files = BusFiles(prefix.clone());
+    let prefix = BusPrefix::new();
     let mut svc = Service::start(&prefix, &[]);
     let bus = Bus::open_with_prefix("test-observer", &prefix).unwrap();
     let events = bus.observer(&topics::ACTUATOR_EVENTS, 64).unwrap();
@@ -352,8 +322,7 @@ fn sigterm_sends_stop_and_exits_zero() {
 
 #[test]
 fn predictions_become_timed_assists() {
-    let prefix = unique_prefix();
-    let _files = BusFiles(prefix.clone());
+    let prefix = BusPrefix::new();
     let mut svc = Service::start(&prefix, &["--t-dr-ms", "60"]);
     let bus = Bus::open_with_prefix("test-predictor", &prefix).unwrap();
     let publisher = bus.publisher(&topics::PREDICTIONS).unwrap();
@@ -467,16 +436,14 @@ fn estop_stop_is_acknowledged_through_a_board_link_that_drops_bytes() {
     // The board loses every 23rd byte from the host and sends garbage before every 3rd frame:
     // about one STOP (7 bytes) in three is lost, and must be written again until the board
     // ACKs one (10 rounds: without the retry, one of them fails with p > 0.97).
-    let dir = std::env::temp_dir().join(format!("exo-actuate-{}", unique_prefix()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = temp_dir("actuate");
     let path = dir.join("lossy.toml");
     std::fs::write(
         &path,
         "[emulated_board]\nrx_drop_every = 23\ntx_garbage_every = 3\n",
     )
     .unwrap();
-    let prefix = unique_prefix();
-    let _files = BusFiles(prefix.clone());
+    let prefix = BusPrefix::new();
     let mut svc = Service::start(&prefix, &["--config", path.to_str().unwrap()]);
     let bus = Bus::open_with_prefix("test-supervisor", &prefix).unwrap();
     let events = bus.observer(&topics::ACTUATOR_EVENTS, 4096).unwrap();
@@ -532,7 +499,6 @@ fn estop_stop_is_acknowledged_through_a_board_link_that_drops_bytes() {
     svc.signal(libc::SIGTERM);
     let status = svc.wait();
     let log = svc.stderr();
-    let _ = std::fs::remove_dir_all(&dir);
     assert!(status.success(), "exit {status:?}; stderr:\n{log}");
     let summary = log
         .lines()
@@ -565,8 +531,7 @@ fn a_board_reset_or_fault_stops_the_motors_and_a_reset_board_is_configured_again
     use exo_actuate::emulator::{Emulator, EmulatorConfig};
     use exo_actuate::protocol::fault_bits;
     let (emu, path) = Emulator::spawn(EmulatorConfig::default()).unwrap();
-    let prefix = unique_prefix();
-    let _files = BusFiles(prefix.clone());
+    let prefix = BusPrefix::new();
     let mut svc = Service::start(&prefix, &["--board", &path]);
     let bus = Bus::open_with_prefix("test-supervisor", &prefix).unwrap();
     let events = bus.observer(&topics::ACTUATOR_EVENTS, 4096).unwrap();

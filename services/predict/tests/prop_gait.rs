@@ -5,16 +5,6 @@
 use exo_predict::gait::{GaitConfig, GaitConfigError, GaitTracker};
 use proptest::prelude::*;
 
-fn config() -> ProptestConfig {
-    ProptestConfig {
-        cases: std::env::var("PROPTEST_CASES")
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(256),
-        ..ProptestConfig::default()
-    }
-}
-
 const F32_FIELDS: [&str; 6] = [
     "toe_threshold_n",
     "swing_load_n",
@@ -61,7 +51,6 @@ fn huge_swing_load_and_hysteresis_gave_an_infinite_stance_threshold() {
 }
 
 proptest! {
-    #![proptest_config(config())]
 
     #[test]
     fn random_settings_give_usable_thresholds_or_name_the_field(

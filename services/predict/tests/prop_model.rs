@@ -10,16 +10,6 @@ use exo_predict::model::{METADATA_KEY, Model, ModelProblem};
 use proptest::prelude::*;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
-fn config() -> ProptestConfig {
-    ProptestConfig {
-        cases: std::env::var("PROPTEST_CASES")
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(256),
-        ..ProptestConfig::default()
-    }
-}
-
 const GOOD: &[u8] = include_bytes!("../models/default.safetensors");
 
 /// The file's parts: header length, tensors (name, dtype, shape, bytes) and the metadata map.
@@ -172,7 +162,6 @@ fn corrupt_header_json_named_no_byte() {
 }
 
 proptest! {
-    #![proptest_config(config())]
 
     #[test]
     fn a_cut_file_is_refused_naming_the_byte(cut in 0usize..GOOD.len()) {

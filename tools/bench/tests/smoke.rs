@@ -6,15 +6,10 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+use exo_testkit::temp_dir;
+
 fn exe() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_exo-bench"))
-}
-
-fn temp_dir(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("exo-bench-test-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
 }
 
 fn run(args: &[&str], out: &Path) -> serde_json::Value {
@@ -69,7 +64,7 @@ fn help_and_bad_arguments() {
 
 #[test]
 fn quick_hop_and_table1_report_parses() {
-    let out = temp_dir("hop");
+    let out = temp_dir("bench-hop");
     let r = run(&["--quick", "--only", "hop,table1", "--runs", "1"], &out);
     for pattern in ["rate", "burst"] {
         for t in ["iceoryx2", "uds", "channel"] {
@@ -96,7 +91,6 @@ fn quick_hop_and_table1_report_parses() {
         targets[1]
     );
     assert_clean(&r);
-    let _ = std::fs::remove_dir_all(&out);
 }
 
 /// Regression: this test returned early, and passed, when the service binaries were not built,
@@ -116,7 +110,7 @@ fn short_chain_fails_instead_of_skipping_when_a_service_is_not_built() {
          `cargo build --release --workspace`), then run this test again",
         dir.display()
     );
-    let out = temp_dir("chain");
+    let out = temp_dir("bench-chain");
     let r = run(
         &[
             "--only",
@@ -146,5 +140,4 @@ fn short_chain_fails_instead_of_skipping_when_a_service_is_not_built() {
         r["targets"][2]
     );
     assert_clean(&r);
-    let _ = std::fs::remove_dir_all(&out);
 }

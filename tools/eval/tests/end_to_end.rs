@@ -202,7 +202,6 @@ fn quick_sweep_writes_everything_and_the_model_evaluates_alone() {
     check_svg(&out2.join("trace.svg"));
     assert!(out2.join("frames_s02_t04.csv").exists());
     assert!(out2.join("frames_s02_t03.csv").exists());
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -298,7 +297,6 @@ fn switch_column_gives_the_switch_timing_section() {
     assert!(csv.lines().next().unwrap().ends_with(",assist_switch"));
     let trace = read(&out.join("trace.svg"));
     assert!(trace.contains(">switch<"));
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -372,5 +370,4 @@ fn bad_inputs_give_clear_errors() {
     let o = exo_eval(&["--help"]);
     ok(&o);
     assert!(String::from_utf8_lossy(&o.stdout).contains("--sweep"));
-    let _ = std::fs::remove_dir_all(&dir);
 }

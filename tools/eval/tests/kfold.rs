@@ -176,7 +176,6 @@ fn kfold_over_trials_tests_every_trial_once_and_agrees_with_the_predictions_csv(
     assert!(md.contains("| s01 1/3 | 1 |"), "{md}");
     assert!(md.contains("| **all folds** | 6 |"), "{md}");
     assert!(md.contains("toe-off first / later ms"), "{md}");
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -213,7 +212,6 @@ fn kfold_over_subjects_never_trains_on_a_test_subject() {
             .to_string()
             .contains("3 subjects, so 3 folds instead of 5")
     );
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -237,7 +235,6 @@ fn the_paper_split_stays_a_mode_and_lists_what_it_does_not_test() {
     assert_eq!(strings(&r["untested_trials"]), ["s01/t01", "s01/t02"]);
     let md = std::fs::read_to_string(out.join("kfold-paper.md")).unwrap();
     assert!(md.contains("Not tested by any fold (2)"), "{md}");
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -275,5 +272,4 @@ fn kfold_refuses_too_few_trials_or_folds_clearly() {
     assert!(e.contains("the dataset has 1 subject(s)"), "{e}");
     let e = run("trials", "1");
     assert!(e.contains("--folds: expected at least 2"), "{e}");
-    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -194,7 +194,6 @@ fn predictions_csv_rows_equal_a_direct_prediction_step_run() {
         notes.contains("trained on 2 of these trials (s01/t01, s02/t01)"),
         "{notes}"
     );
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -251,7 +250,6 @@ fn heel_and_toe_cells_without_body_mass_and_long_standing_work_as_they_are() {
         .collect();
     assert!(onsets.len() >= 2 * 4, "{onsets:?}");
     assert!(onsets.iter().all(|&t| t > 30.0), "{onsets:?}");
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -285,5 +283,4 @@ fn a_model_for_other_cells_is_refused_naming_the_file() {
         "{err}"
     );
     assert!(err.contains("predicts cells"), "{err}");
-    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -5,16 +5,6 @@
 use exo_supervisor::{Pipeline, PipelineError};
 use proptest::prelude::*;
 
-fn config() -> ProptestConfig {
-    ProptestConfig {
-        cases: std::env::var("PROPTEST_CASES")
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(256),
-        ..ProptestConfig::default()
-    }
-}
-
 const VALID: &str = r#"# a pipeline
 [bus]
 prefix = "proptest_"
@@ -202,7 +192,6 @@ fn the_valid_pipeline_loads() {
 }
 
 proptest! {
-    #![proptest_config(config())]
 
     #[test]
     fn arbitrary_text_never_panics_and_errors_are_located(

@@ -1,27 +1,24 @@
 //! Helpers shared by the integration tests: private temp dirs, unique bus prefixes, polling.
 #![allow(dead_code)]
 
-use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU32, Ordering};
+use std::path::Path;
 use std::time::{Duration, Instant};
 
 use exo_supervisor::{Pipeline, Supervisor, SupervisorEvent};
 
-static COUNTER: AtomicU32 = AtomicU32::new(0);
-
-/// A directory of its own for one test, removed on drop, with the bus prefixes the test used:
-/// their shared memory and iceoryx2 files are removed on drop too (the supervisor joins the
-/// bus, and iceoryx2 keeps a management segment per prefix; a SIGKILLed supervisor leaves its
-/// node's files). Declare it first in a test so it drops last.
-pub struct TempDir(pub PathBuf, std::sync::Mutex<Vec<String>>);
+/// A directory of its own for one test (the test kit's [`exo_testkit::TempDir`]: removed on
+/// drop, kept when the test fails), with the bus prefixes the test used: their shared memory and
+/// iceoryx2 files are removed on drop too (the supervisor joins the bus, and iceoryx2 keeps a
+/// management segment per prefix; a SIGKILLed supervisor leaves its node's files). Declare it
+/// first in a test so it drops last.
+pub struct TempDir(exo_testkit::TempDir, std::sync::Mutex<Vec<String>>);
 
 impl TempDir {
     pub fn new(test: &str) -> Self {
-        let n = COUNTER.fetch_add(1, Ordering::SeqCst);
-        let dir = std::env::temp_dir().join(format!("exo-sup-{test}-{}-{n}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        Self(dir, std::sync::Mutex::new(Vec::new()))
+        Self(
+            exo_testkit::temp_dir(&format!("sup-{test}")),
+            std::sync::Mutex::new(Vec::new()),
+        )
     }
 
     /// A fresh bus prefix whose files this directory removes when it drops.
@@ -32,56 +29,32 @@ impl TempDir {
     }
 
     pub fn path(&self) -> &Path {
-        &self.0
+        self.0.path()
     }
 
     pub fn read(&self, rel: &str) -> String {
-        std::fs::read_to_string(self.0.join(rel)).unwrap_or_default()
+        exo_testkit::read(&self.0.join(rel))
     }
 }
 
 impl Drop for TempDir {
     fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
         for prefix in self.1.lock().unwrap().iter() {
             remove_bus_files(prefix);
         }
     }
 }
 
-/// Removes every file of bus `prefix` in `/dev/shm` and `/tmp/iceoryx2` (once its processes
-/// are gone).
+/// Removes every file of bus `prefix` (the test kit's [`exo_testkit::remove_bus_files`], once
+/// its processes are gone), and the control socket and token a SIGKILLed supervisor left.
 pub fn remove_bus_files(prefix: &str) {
-    fn walk(dir: &Path, prefix: &str) {
-        let Ok(rd) = std::fs::read_dir(dir) else {
-            return;
-        };
-        for e in rd.flatten() {
-            let p = e.path();
-            if e.file_name().to_string_lossy().starts_with(prefix) {
-                if p.is_dir() {
-                    let _ = std::fs::remove_dir_all(&p);
-                } else {
-                    let _ = std::fs::remove_file(&p);
-                }
-            } else if p.is_dir() {
-                walk(&p, prefix);
-            }
-        }
-    }
-    walk(Path::new("/dev/shm"), prefix);
-    walk(Path::new("/tmp/iceoryx2"), prefix);
-    // A supervisor that was SIGKILLed leaves its control socket and its token.
+    exo_testkit::remove_bus_files(prefix);
     let socket = exo_supervisor::control::default_socket_path(prefix);
     let _ = std::fs::remove_file(exo_supervisor::control::token_path(&socket));
     let _ = std::fs::remove_file(socket);
 }
 
-/// A bus prefix no other test (or run) uses.
-pub fn unique_prefix() -> String {
-    let n = COUNTER.fetch_add(1, Ordering::SeqCst);
-    format!("exo_suptest_{}_{n}_", std::process::id())
-}
+pub use exo_testkit::unique_prefix;
 
 /// Writes `[bus]` + `[supervisor]` + `services` into `<dir>/pipeline.toml` and loads it.
 pub fn pipeline(dir: &TempDir, supervisor: &str, services: &str) -> Pipeline {

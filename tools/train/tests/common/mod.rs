@@ -7,16 +7,15 @@
 
 use std::collections::BTreeMap;
 use std::f32::consts::PI;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use exo_shared::dataset::{DatasetMeta, SubjectMeta, Trial, write_meta, write_trial};
 use exo_shared::payload::{FEET, MAX_CELLS, MAX_IMUS};
 
-pub fn tmp_dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("exo-train-test-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+/// A scratch directory of the test kit ([`exo_testkit::temp_dir`]): removed when the test
+/// passes, kept when it fails.
+pub fn tmp_dir(name: &str) -> exo_testkit::TempDir {
+    exo_testkit::temp_dir(&format!("train-{name}"))
 }
 
 /// Force of one foot at gait phase `u` in [0, 1) (stance 0..0.6), body weight `bw` N.
