@@ -17,6 +17,7 @@
 //! * [`raw`]: a raw sample of either stream ([`raw::Raw`]) and the merge/shift helpers of
 //!   recorded streams;
 //! * [`dataset`]: the on-disk dataset format (100 Hz CSV) read and written by the tools;
+//! * [`hash`]: FNV-1a 64 (model ids, data fingerprints, the simulator's trial seeds);
 //! * [`access`]: access rights: no file or segment of the pipeline is accessible by other users
 //!   (umask, the bus's node counter segment).
 //!
@@ -28,6 +29,7 @@ pub mod access;
 pub mod bus;
 pub mod clock;
 pub mod dataset;
+pub mod hash;
 pub mod logging;
 pub mod payload;
 pub mod raw;

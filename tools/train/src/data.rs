@@ -6,9 +6,10 @@
 
 use std::collections::BTreeSet;
 use std::fmt;
+use std::hash::Hasher;
 
 use exo_predict::align::{self, Rotation};
-use exo_predict::model::Fnv1a;
+use exo_shared::hash::FnvHasher;
 use exo_shared::payload::IMU_CHANNELS;
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
@@ -241,7 +242,7 @@ pub fn mean_std(trials: &[&[f32]], width: usize) -> (Vec<f32>, Vec<f32>) {
 
 /// FNV-1a over the given trials' identities and values (what the model was fitted on).
 pub fn fingerprint(data: &Data, trials: &[usize]) -> u64 {
-    let mut h = Fnv1a::new();
+    let mut h = FnvHasher::default();
     for name in data.inputs.iter().chain(&data.outputs) {
         h.write(name.as_bytes());
         h.write(&[0]);

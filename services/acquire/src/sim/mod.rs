@@ -74,12 +74,5 @@ pub(crate) fn mix(seed: u64, key: u64) -> u64 {
     splitmix(seed ^ splitmix(key))
 }
 
-/// FNV-1a of bytes (stable across platforms and releases, unlike `std`'s hasher).
-pub(crate) fn fnv1a(bytes: &[u8]) -> u64 {
-    let mut h = 0xcbf2_9ce4_8422_2325u64;
-    for &b in bytes {
-        h ^= b as u64;
-        h = h.wrapping_mul(0x0100_0000_01b3);
-    }
-    h
-}
+/// FNV-1a 64 of bytes (stable across platforms and releases, unlike `std`'s hasher).
+pub(crate) use exo_shared::hash::fnv1a64 as fnv1a;
