@@ -74,13 +74,18 @@ pub struct Proc {
 }
 
 impl Proc {
-    /// Starts `bin(name)` with `args` on bus `prefix`; stdout/stderr go to `log`.
+    /// Starts `bin(name)` with `args` on bus `prefix`; stdout/stderr go to `log`. A supervisor
+    /// without a `state_dir` keeps its e-stop state under `$XDG_STATE_HOME/exo`: that is the
+    /// log's directory (the test's own), so nothing lands in the user's `~/.local/state`.
     pub fn spawn(name: &str, args: &[&str], prefix: &str, log: &Path) -> Proc {
         let out = std::fs::File::create(log).unwrap();
         let err = out.try_clone().unwrap();
+        let state_home = log.parent().unwrap_or(Path::new("."));
         let child = Command::new(bin(name))
             .args(args)
             .env("EXO_BUS_PREFIX", prefix)
+            .env("XDG_STATE_HOME", state_home)
+            .env_remove("STATE_DIRECTORY")
             .env("RUST_LOG", "info")
             .stdin(Stdio::null())
             .stdout(out)
