@@ -54,6 +54,8 @@ pub enum EvalError {
     /// The session calibration of a trial (IMU rotation, standing load) failed.
     #[error("{trial}: calibrating the model to the trial: {error}")]
     Calibration { trial: String, error: String },
+    #[error(transparent)]
+    Figure(#[from] exo_svg::FigureError),
     #[error("gait settings: {0}")]
     Gait(exo_predict::gait::GaitConfigError),
     #[error("{trial}: prediction failed at frame {frame}: {error}")]

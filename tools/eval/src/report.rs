@@ -22,10 +22,11 @@ use crate::svg::{self, BoxChart, BoxSeries, Chart, RefLine, Series};
 use crate::timing::{SwitchDiffs, TimingStats, TrialTiming, switch_diffs};
 use crate::trace::TrialRun;
 use crate::{EvalError, paper};
+use exo_svg::plotters::style::{BLACK, RGBColor};
 
-const OURS: &str = "#d62728";
-const OURS2: &str = "#1f5fa8";
-const PAPER: &str = "#555555";
+const OURS: RGBColor = RGBColor(0xd6, 0x27, 0x28);
+const OURS2: RGBColor = RGBColor(0x1f, 0x5f, 0xa8);
+const PAPER: RGBColor = RGBColor(0x55, 0x55, 0x55);
 
 fn write(dir: &Path, name: &str, text: &str, files: &mut Vec<String>) -> Result<(), EvalError> {
     let p = dir.join(name);
@@ -69,25 +70,25 @@ pub fn write_all(
             report.trace.from_s,
             report.trace.to_s,
             &title,
-        ),
+        )?,
         &mut files,
     )?;
     if let Some(sw) = &report.sweep {
         let (n_chart, s_chart) = curve_charts(&sw.n_curve, &sw.s_curve);
-        write(dir, "n_curve.svg", &svg::line_chart(&n_chart), &mut files)?;
-        write(dir, "s_curve.svg", &svg::line_chart(&s_chart), &mut files)?;
+        write(dir, "n_curve.svg", &svg::line_chart(&n_chart)?, &mut files)?;
+        write(dir, "s_curve.svg", &svg::line_chart(&s_chart)?, &mut files)?;
     }
     let (mae_chart, timing_chart) = subject_charts(report);
     write(
         dir,
         "subject_mae.svg",
-        &svg::bar_chart(&mae_chart),
+        &svg::bar_chart(&mae_chart)?,
         &mut files,
     )?;
     write(
         dir,
         "subject_timing.svg",
-        &svg::bar_chart(&timing_chart),
+        &svg::bar_chart(&timing_chart)?,
         &mut files,
     )?;
     if report.dataset.switch_column {
@@ -95,13 +96,13 @@ pub fn write_all(
         write(
             dir,
             "switch_timing_walking.svg",
-            &svg::box_chart(&walking),
+            &svg::box_chart(&walking)?,
             &mut files,
         )?;
         write(
             dir,
             "switch_timing_start.svg",
-            &svg::box_chart(&start),
+            &svg::box_chart(&start)?,
             &mut files,
         )?;
     }
@@ -259,7 +260,7 @@ fn subject_charts(report: &Report) -> (Chart, Chart) {
             RefLine {
                 label: format!("paper, all ({} N)", paper::MAE_OVERALL_N),
                 value: paper::MAE_OVERALL_N,
-                color: "#000",
+                color: BLACK,
             },
         ],
         band: Some((
@@ -318,7 +319,11 @@ fn subject_charts(report: &Report) -> (Chart, Chart) {
 
 /// Box fills of the Fig. 12 comparisons: the paper's dark grey (predicted − measured) and light
 /// grey (predicted − switch), and white for measured − switch.
-const BOX_FILLS: [&str; 3] = ["#666666", "#c8c8c8", "#ffffff"];
+const BOX_FILLS: [RGBColor; 3] = [
+    RGBColor(0x66, 0x66, 0x66),
+    RGBColor(0xc8, 0xc8, 0xc8),
+    RGBColor(0xff, 0xff, 0xff),
+];
 
 /// The Fig. 12 box plots, walking and start of walking: per subject and all subjects pooled.
 fn switch_charts(

@@ -1,30 +1,38 @@
-//! Hand-written SVG figures (no plotting dependency), in the style of the project's other
-//! figures (`exo-sim`'s trial plot, `exo`'s latency histograms): plain polylines, rectangles,
-//! axes and labels that render anywhere.
+//! The evaluation's figures, through `plotters` ([`exo_svg`]):
 //!
 //! * [`trace_figure`]: the paper's Fig. 7: measured (blue, dashed) and predicted (red) force of
 //!   every cell of one trial, with the measured (black, dashed) and predicted (red) assist
 //!   timings of the cell's foot as vertical lines, and switch presses (blue) when present;
-//! * [`line_chart`]: the n- and s-curves (categorical x axis, one polyline per series);
+//! * [`line_chart`]: the n- and s-curves (categorical x axis, one line per series);
 //! * [`bar_chart`]: grouped bars per subject with reference lines and an optional band;
 //! * [`box_chart`]: the paper's Fig. 12: grouped box plots of signed time differences per
 //!   subject (Tukey boxes: quartiles, median, whiskers to the furthest value within 1.5 IQR,
 //!   outliers as dots, the mean as a cross).
 
-use std::fmt::Write as _;
+use std::ops::Range;
 
 use exo_predict::model::parse_cell_name;
 use exo_shared::payload::event;
-pub use exo_svg::esc;
-use exo_svg::{fmt_num, nice_step, polyline, simplify};
+use exo_svg::plotters::coord::ranged1d::{DefaultFormatting, KeyPointHint};
+use exo_svg::plotters::coord::types::RangedCoordf64;
+use exo_svg::plotters::prelude::*;
+use exo_svg::plotters::style::text_anchor::{HPos, Pos, VPos};
+use exo_svg::{
+    Area, FRAME, FigureError, GRID, Key, MUTED, bold, fmt_num, font, legend_row, render, thin,
+};
 
 use crate::timing::{TrialTiming, presses, quantile};
 use crate::trace::TrialRun;
 
-const MEASURED: &str = "#1f5fa8";
-const PREDICTED: &str = "#d62728";
-const SWITCH: &str = "#1f77b4";
-const FONT: &str = r#"font-family="Helvetica, Arial, sans-serif" font-size="11""#;
+const MEASURED: RGBColor = RGBColor(0x1f, 0x5f, 0xa8);
+const PREDICTED: RGBColor = RGBColor(0xd6, 0x27, 0x28);
+const SWITCH: RGBColor = RGBColor(0x1f, 0x77, 0xb4);
+const MEAN: RGBColor = RGBColor(0xbb, 0x00, 0x00);
+const BAND: RGBColor = RGBColor(0x99, 0x99, 0x99);
+/// The figure's title takes this much of the top margin.
+const TITLE: u32 = 32;
+/// Where the legend row sits under the title.
+const LEGEND_Y: i32 = 8;
 
 /// A value label: 3 decimals below 1, 1 below 100, none above.
 fn label_num(v: f64) -> String {
@@ -37,116 +45,16 @@ fn label_num(v: f64) -> String {
     }
 }
 
-/// Value axis: rounded range and step for values `lo..hi` with about `ticks` ticks.
-fn value_axis(mut lo: f64, mut hi: f64, ticks: f64) -> (f64, f64, f64) {
+/// A value range for `lo..hi` with a 4 % margin (a unit range when empty or not finite).
+fn padded(lo: f64, hi: f64) -> Range<f64> {
     if !lo.is_finite() || !hi.is_finite() {
-        (lo, hi) = (0.0, 1.0);
-    } else if hi <= lo {
-        hi = lo + 1.0;
+        return 0.0..1.0;
     }
-    let step = nice_step(hi - lo, ticks);
-    ((lo / step).floor() * step, (hi / step).ceil() * step, step)
-}
-
-/// Value axis fitted to `lo..hi` with a 4 % margin, ticks every `step` inside it.
-fn tight_axis(lo: f64, hi: f64, ticks: f64) -> (f64, f64, f64) {
-    if !lo.is_finite() || !hi.is_finite() || hi <= lo {
-        return value_axis(lo, hi, ticks);
+    if hi <= lo {
+        return lo..lo + 1.0;
     }
     let m = (hi - lo) * 0.04;
-    let (lo, hi) = (lo - m, hi + m);
-    (lo, hi, nice_step(hi - lo, ticks))
-}
-
-/// Horizontal grid lines and value labels of a panel.
-#[allow(clippy::too_many_arguments)]
-fn y_grid(out: &mut String, left: f64, width: f64, top: f64, h: f64, lo: f64, hi: f64, step: f64) {
-    let mut v = (lo / step - 1e-9).ceil() * step;
-    while v <= hi + step * 1e-6 {
-        let y = top + h - (v - lo) / (hi - lo) * h;
-        let _ = writeln!(
-            out,
-            r##"<line x1="{left}" y1="{y:.1}" x2="{:.1}" y2="{y:.1}" stroke="#e6e6e6" stroke-width="0.6"/><text x="{:.1}" y="{:.1}" text-anchor="end">{}</text>"##,
-            left + width,
-            left - 4.0,
-            y + 4.0,
-            fmt_num(v)
-        );
-        v += step;
-    }
-}
-
-fn header(out: &mut String, w: f64, h: f64, title: &str) {
-    let _ = writeln!(
-        out,
-        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w:.0}" height="{h:.0}" viewBox="0 0 {w:.0} {h:.0}" {FONT}>"#
-    );
-    let _ = writeln!(out, r#"<rect width="100%" height="100%" fill="white"/>"#);
-    let _ = writeln!(
-        out,
-        r#"<text x="20" y="22" font-size="14" font-weight="bold">{}</text>"#,
-        esc(title)
-    );
-}
-
-/// How a legend entry is drawn.
-#[derive(Clone, Copy)]
-enum Key<'a> {
-    Line(Option<&'a str>),
-    Bar,
-    /// A filled swatch with an outline (box plots: a white box stays visible).
-    Boxed,
-    /// A hollow marker (isolated reference points).
-    Marker,
-}
-
-fn legend(out: &mut String, x: f64, y: f64, items: &[(&str, &str, Key)]) {
-    let mut x = x;
-    for (label, color, key) in items {
-        match key {
-            Key::Bar => {
-                let _ = write!(
-                    out,
-                    r#"<rect x="{x:.1}" y="{:.1}" width="14" height="9" fill="{color}"/>"#,
-                    y - 8.0
-                );
-            }
-            Key::Boxed => {
-                let _ = write!(
-                    out,
-                    r##"<rect x="{x:.1}" y="{:.1}" width="14" height="9" fill="{color}" stroke="#222" stroke-width="0.8"/>"##,
-                    y - 8.0
-                );
-            }
-            Key::Marker => {
-                let _ = write!(
-                    out,
-                    r#"<circle cx="{:.1}" cy="{:.1}" r="3.5" fill="white" stroke="{color}" stroke-width="1.5"/>"#,
-                    x + 9.0,
-                    y - 4.0
-                );
-            }
-            Key::Line(dash) => {
-                let dash = dash
-                    .map(|d| format!(r#" stroke-dasharray="{d}""#))
-                    .unwrap_or_default();
-                let _ = write!(
-                    out,
-                    r#"<line x1="{x:.1}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="{color}" stroke-width="2"{dash}/>"#,
-                    y - 4.0,
-                    x + 18.0,
-                    y - 4.0
-                );
-            }
-        }
-        let _ = writeln!(
-            out,
-            r#"<text x="{:.1}" y="{y:.1}">{}</text>"#,
-            x + 22.0,
-            esc(label)
-        );
-        x += 30.0 + 6.2 * label.chars().count() as f64;
-    }
+    lo - m..hi + m
 }
 
 /// The paper's Fig. 7 for `run` between `from_s` and `to_s`.
@@ -156,153 +64,169 @@ pub fn trace_figure(
     from_s: f64,
     to_s: f64,
     title: &str,
-) -> String {
-    const WIDTH: f64 = 1100.0;
-    const LEFT: f64 = 64.0;
-    const RIGHT: f64 = 110.0;
-    const TOP: f64 = 58.0;
-    const PANEL: f64 = 82.0;
-    const GAP: f64 = 10.0;
-    const BOTTOM: f64 = 44.0;
+) -> Result<String, FigureError> {
+    const WIDTH: u32 = 1100;
+    const TOP: u32 = 58;
+    const PANEL: u32 = 82;
+    const GAP: u32 = 10;
+    const BOTTOM: u32 = 44;
     let k = run.n_cells();
-    let rows: Vec<usize> = (0..run.frames())
-        .filter(|&i| run.t[i] >= from_s && run.t[i] <= to_s)
-        .collect();
-    let height = TOP + k as f64 * (PANEL + GAP) + BOTTOM;
-    let plot_w = WIDTH - LEFT - RIGHT;
-    let span = (to_s - from_s).max(1e-9);
-    let xs = |t: f64| LEFT + (t - from_s) / span * plot_w;
-    let mut out = String::with_capacity(128 * 1024);
-    header(&mut out, WIDTH, height, title);
+    let height = TOP + k as u32 * (PANEL + GAP) + BOTTOM;
     let mut items = vec![
-        ("measured force", MEASURED, Key::Line(Some("5,3"))),
-        ("predicted force", PREDICTED, Key::Line(None)),
-        ("measured assist timing", "#000", Key::Line(Some("4,3"))),
-        ("predicted assist timing", PREDICTED, Key::Line(None)),
+        ("measured force", MEASURED, Key::Line { dashed: true }),
+        ("predicted force", PREDICTED, Key::Line { dashed: false }),
+        ("measured assist timing", BLACK, Key::Line { dashed: true }),
+        (
+            "predicted assist timing",
+            PREDICTED,
+            Key::Line { dashed: false },
+        ),
     ];
     if run.switch.is_some() {
-        items.push(("switch", SWITCH, Key::Line(None)));
+        items.push(("switch", SWITCH, Key::Line { dashed: false }));
     }
-    legend(&mut out, LEFT, 42.0, &items);
-    let in_view = |i: usize| run.t[i] >= from_s && run.t[i] <= to_s;
-    let switch_frames: Vec<usize> = run
-        .switch
-        .as_deref()
-        .map(presses)
-        .unwrap_or_default()
-        .into_iter()
-        .filter(|&i| in_view(i))
-        .collect();
-    let t_step = nice_step(span, 10.0);
-    for c in 0..k {
-        let y0 = TOP + c as f64 * (PANEL + GAP);
-        let foot = parse_cell_name(&run.cells[c]).map(|(f, _)| f);
+    let view = TraceView::new(run, from_s, to_s);
+    render(WIDTH, height, title, |body| {
+        legend_row(body, (TRACE_LEFT as i32, LEGEND_Y), &items)?;
+        let mut rest = body.margin(TOP - TITLE, 0, 0, 0);
+        for c in 0..k {
+            let last = c + 1 == k;
+            let (area, below) = rest.split_vertically(PANEL + GAP + if last { BOTTOM } else { 0 });
+            view.panel(&area, timing, c, GAP, if last { BOTTOM } else { 0 })?;
+            rest = below;
+        }
+        Ok(())
+    })
+}
+
+const TRACE_LEFT: u32 = 64;
+const TRACE_RIGHT: u32 = 110;
+
+/// The frames of a trial a trace figure shows.
+struct TraceView<'a> {
+    run: &'a TrialRun,
+    from_s: f64,
+    to_s: f64,
+    rows: Vec<usize>,
+    ts: Vec<f64>,
+    switch_frames: Vec<usize>,
+}
+
+impl<'a> TraceView<'a> {
+    fn new(run: &'a TrialRun, from_s: f64, to_s: f64) -> Self {
+        let in_view = |i: usize| run.t[i] >= from_s && run.t[i] <= to_s;
+        let rows: Vec<usize> = (0..run.frames()).filter(|&i| in_view(i)).collect();
+        let ts = rows.iter().map(|&i| run.t[i]).collect();
+        let switch_frames = run
+            .switch
+            .as_deref()
+            .map(presses)
+            .unwrap_or_default()
+            .into_iter()
+            .filter(|&i| in_view(i))
+            .collect();
+        Self {
+            run,
+            from_s,
+            to_s,
+            rows,
+            ts,
+            switch_frames,
+        }
+    }
+
+    fn in_view(&self, i: usize) -> bool {
+        self.run.t[i] >= self.from_s && self.run.t[i] <= self.to_s
+    }
+
+    /// The panel of cell `c`: its two forces, the timing lines of its foot, the switch presses.
+    fn panel(
+        &self,
+        area: &Area<'_>,
+        timing: &TrialTiming,
+        c: usize,
+        gap: u32,
+        x_axis: u32,
+    ) -> Result<(), FigureError> {
+        let (run, k) = (self.run, self.run.n_cells());
+        let column = |vals: &[f32]| -> Vec<f64> {
+            self.rows.iter().map(|&i| vals[i * k + c] as f64).collect()
+        };
+        let (measured, predicted) = (column(&run.measured), column(&run.predicted));
         let (mut lo, mut hi) = (0f64, f64::NEG_INFINITY);
-        for &i in &rows {
-            for v in [run.measured[i * k + c], run.predicted[i * k + c]] {
-                lo = lo.min(v as f64);
-                hi = hi.max(v as f64);
-            }
+        for v in measured.iter().chain(&predicted) {
+            lo = lo.min(*v);
+            hi = hi.max(*v);
         }
-        let (lo, hi, step) = tight_axis(lo, hi, 3.0);
-        let ys = |v: f64| y0 + PANEL - (v - lo) / (hi - lo) * PANEL;
-        let _ = writeln!(
-            out,
-            r##"<rect x="{LEFT}" y="{y0:.1}" width="{plot_w:.1}" height="{PANEL}" fill="none" stroke="#444" stroke-width="0.8"/>"##
-        );
-        y_grid(&mut out, LEFT, plot_w, y0, PANEL, lo, hi, step);
-        let mut tk = (from_s / t_step).ceil() * t_step;
-        while tk <= to_s + 1e-9 {
-            let x = xs(tk);
-            let _ = writeln!(
-                out,
-                r##"<line x1="{x:.1}" y1="{y0:.1}" x2="{x:.1}" y2="{:.1}" stroke="#e6e6e6" stroke-width="0.6"/>"##,
-                y0 + PANEL
-            );
-            if c + 1 == k {
-                let _ = writeln!(
-                    out,
-                    r#"<text x="{x:.1}" y="{:.1}" text-anchor="middle">{}</text>"#,
-                    y0 + PANEL + 14.0,
-                    fmt_num(tk)
-                );
-            }
-            tk += t_step;
-        }
-        // timing lines of this cell's foot
-        if let Some(f) = foot {
-            let line = |out: &mut String, i: usize, color: &str, width: f64, dash: &str| {
-                let x = xs(run.t[i]);
-                let _ = writeln!(
-                    out,
-                    r#"<line x1="{x:.1}" y1="{y0:.1}" x2="{x:.1}" y2="{:.1}" stroke="{color}" stroke-width="{width}"{dash}/>"#,
-                    y0 + PANEL
-                );
-            };
-            // predicted first: a measured (dashed, black) line on the same frame stays visible
+        let span = (self.to_s - self.from_s).max(1e-9);
+        let mut chart = ChartBuilder::on(area)
+            .margin_bottom(gap)
+            .margin_right(TRACE_RIGHT)
+            .y_label_area_size(TRACE_LEFT)
+            .x_label_area_size(x_axis)
+            .build_cartesian_2d(self.from_s..self.from_s + span, padded(lo, hi))?;
+        chart
+            .configure_mesh()
+            .x_labels(10)
+            .y_labels(4)
+            .x_desc(if x_axis > 0 { "time (s)" } else { "" })
+            .light_line_style(TRANSPARENT)
+            .bold_line_style(GRID)
+            .x_label_formatter(&|v| fmt_num(*v))
+            .y_label_formatter(&|v| fmt_num(*v))
+            .label_style(font(11))
+            .draw()?;
+        let y = chart.y_range();
+        let vline = |t: f64| vec![(t, y.start), (t, y.end)];
+        // predicted first: a measured (dashed, black) line on the same frame stays visible
+        if let Some(f) = parse_cell_name(&run.cells[c]).map(|(f, _)| f) {
             let bit = event::swing_onset(f);
-            for i in rows
+            chart.draw_series(
+                self.rows
+                    .iter()
+                    .filter(|&&i| run.events_predicted[i] & bit != 0)
+                    .map(|&i| PathElement::new(vline(run.t[i]), PREDICTED.stroke_width(2))),
+            )?;
+            for o in timing
+                .onsets
                 .iter()
-                .copied()
-                .filter(|&i| run.events_predicted[i] & bit != 0)
+                .filter(|o| o.foot == f && self.in_view(o.measured))
             {
-                line(&mut out, i, PREDICTED, 2.0, "");
-            }
-            for o in timing.onsets.iter().filter(|o| o.foot == f) {
-                if in_view(o.measured) {
-                    line(
-                        &mut out,
-                        o.measured,
-                        "#000",
-                        1.1,
-                        r#" stroke-dasharray="4,3""#,
-                    );
-                }
+                chart.draw_series(DashedLineSeries::new(
+                    vline(run.t[o.measured]),
+                    4,
+                    3,
+                    BLACK.stroke_width(1),
+                ))?;
             }
         }
-        for &i in &switch_frames {
-            let x = xs(run.t[i]);
-            let _ = writeln!(
-                out,
-                r#"<line x1="{x:.1}" y1="{y0:.1}" x2="{x:.1}" y2="{:.1}" stroke="{SWITCH}" stroke-width="1.4" opacity="0.8"/>"#,
-                y0 + PANEL
-            );
-        }
-        for (vals, color, dash) in [
-            (&run.measured, MEASURED, Some("5,3")),
-            (&run.predicted, PREDICTED, None),
-        ] {
-            let pts: Vec<(f64, f64)> = rows
+        chart.draw_series(
+            self.switch_frames
                 .iter()
-                .map(|&i| (xs(run.t[i]), ys(vals[i * k + c] as f64)))
-                .collect();
-            polyline(&mut out, &simplify(&pts, 0.3), color, 1.1, dash);
-        }
-        let _ = writeln!(
-            out,
-            r##"<text x="{:.1}" y="{:.1}" font-weight="bold">{}</text><text x="{:.1}" y="{:.1}" fill="#555">N</text>"##,
-            LEFT + plot_w + 8.0,
-            y0 + 16.0,
-            esc(&run.cells[c].replace('_', " ")),
-            LEFT + plot_w + 8.0,
-            y0 + 30.0
-        );
+                .map(|&i| PathElement::new(vline(run.t[i]), SWITCH.mix(0.8).stroke_width(1))),
+        )?;
+        let (x, px) = (chart.x_range(), chart.plotting_area().dim_in_pixel());
+        let fit = |v: &[f64]| thin(&self.ts, v, (&x, &y), px);
+        chart.draw_series(DashedLineSeries::new(
+            fit(&measured),
+            5,
+            3,
+            MEASURED.stroke_width(1),
+        ))?;
+        chart.draw_series(LineSeries::new(fit(&predicted), PREDICTED.stroke_width(1)))?;
+        let (w, _) = area.dim_in_pixel();
+        let x = (w - TRACE_RIGHT) as i32 + 8;
+        area.draw(&Text::new(run.cells[c].replace('_', " "), (x, 6), bold(11)))?;
+        area.draw(&Text::new("N", (x, 20), font(11).color(&MUTED)))?;
+        Ok(())
     }
-    let _ = writeln!(
-        out,
-        r#"<text x="{:.1}" y="{:.1}" text-anchor="middle">time (s)</text>"#,
-        LEFT + plot_w / 2.0,
-        height - 10.0
-    );
-    out.push_str("</svg>\n");
-    out
 }
 
 /// One series of a chart: a value per category (None: no point or bar).
 #[derive(Debug, Clone)]
 pub struct Series {
     pub name: String,
-    pub color: &'static str,
+    pub color: RGBColor,
     pub values: Vec<Option<f64>>,
     /// Reference data: hollow markers (line charts; joined by a dashed line where neighbours).
     pub dashed: bool,
@@ -313,7 +237,7 @@ pub struct Series {
 pub struct RefLine {
     pub label: String,
     pub value: f64,
-    pub color: &'static str,
+    pub color: RGBColor,
 }
 
 /// A chart over categories.
@@ -329,14 +253,15 @@ pub struct Chart {
     pub band: Option<(f64, f64, String)>,
 }
 
-const CW: f64 = 640.0;
-const CH: f64 = 380.0;
-const CL: f64 = 64.0;
-const CR: f64 = 20.0;
-const CT: f64 = 58.0;
-const CB: f64 = 52.0;
+const CW: u32 = 640;
+const CH: u32 = 380;
+const CL: u32 = 64;
+const CR: u32 = 20;
+const CT: u32 = 58;
+const CB: u32 = 52;
 
-fn chart_range(ch: &Chart) -> (f64, f64, f64) {
+/// The value range of a line or bar chart: from 0 to 8 % above the highest value, line or band.
+fn chart_range(ch: &Chart) -> Range<f64> {
     let mut hi = f64::NEG_INFINITY;
     for s in &ch.series {
         for v in s.values.iter().flatten() {
@@ -349,176 +274,234 @@ fn chart_range(ch: &Chart) -> (f64, f64, f64) {
     if let Some((_, b, _)) = &ch.band {
         hi = hi.max(*b);
     }
-    value_axis(0.0, hi * 1.08, 5.0)
-}
-
-fn chart_frame(out: &mut String, ch: &Chart, lo: f64, hi: f64, step: f64) -> (f64, f64) {
-    let (pw, ph) = (CW - CL - CR, CH - CT - CB);
-    header(out, CW, CH, &ch.title);
-    y_grid(out, CL, pw, CT, ph, lo, hi, step);
-    if let Some((a, b, label)) = &ch.band {
-        let ys = |v: f64| CT + ph - (v - lo) / (hi - lo) * ph;
-        let _ = writeln!(
-            out,
-            r##"<rect x="{CL}" y="{:.1}" width="{pw:.1}" height="{:.1}" fill="#999" opacity="0.15"/><text x="{:.1}" y="{:.1}" text-anchor="end" fill="#666">{}</text>"##,
-            ys(*b),
-            (ys(*a) - ys(*b)).max(0.5),
-            CL + pw - 4.0,
-            ys(*b) + 12.0,
-            esc(label)
-        );
+    if !hi.is_finite() || hi <= 0.0 {
+        return 0.0..1.0;
     }
-    let _ = writeln!(
-        out,
-        r##"<rect x="{CL}" y="{CT}" width="{pw:.1}" height="{ph:.1}" fill="none" stroke="#444" stroke-width="0.8"/>"##
-    );
-    let _ = writeln!(
-        out,
-        r#"<text x="{:.1}" y="{:.1}" text-anchor="middle">{}</text><text transform="translate(16,{:.1}) rotate(-90)" text-anchor="middle">{}</text>"#,
-        CL + pw / 2.0,
-        CH - 12.0,
-        esc(&ch.x_label),
-        CT + ph / 2.0,
-        esc(&ch.y_label)
-    );
-    (pw, ph)
+    0.0..hi * 1.08
 }
 
-fn chart_legend(out: &mut String, ch: &Chart, bars: bool) {
-    let mut items: Vec<(&str, &str, Key)> = ch
+/// A category axis over `0..m`: category `i` spans `i..i + 1`, its label and tick at the
+/// middle (bars and boxes of a group sit at fractions of it).
+struct Categories {
+    x: RangedCoordf64,
+    m: usize,
+}
+
+impl Categories {
+    fn new(m: usize) -> Self {
+        let m = m.max(1);
+        Self {
+            x: (0.0..m as f64).into(),
+            m,
+        }
+    }
+}
+
+impl Ranged for Categories {
+    type FormatOption = DefaultFormatting;
+    type ValueType = f64;
+
+    fn map(&self, value: &f64, limit: (i32, i32)) -> i32 {
+        self.x.map(value, limit)
+    }
+
+    fn key_points<Hint: KeyPointHint>(&self, hint: Hint) -> Vec<f64> {
+        if hint.weight().allow_light_points() {
+            return Vec::new();
+        }
+        (0..self.m).map(|i| i as f64 + 0.5).collect()
+    }
+
+    fn range(&self) -> Range<f64> {
+        self.x.range()
+    }
+}
+
+type CategoryChart<'a, 'b> =
+    ChartContext<'a, SVGBackend<'b>, Cartesian2d<Categories, RangedCoordf64>>;
+
+/// The frame of a chart over `categories` with values `y`: axes, grid, labels.
+fn category_chart<'a, 'b>(
+    area: &'a Area<'b>,
+    categories: &[String],
+    y: Range<f64>,
+    (x_label, y_label): (&str, &str),
+    top: u32,
+) -> Result<CategoryChart<'a, 'b>, FigureError> {
+    let mut chart = ChartBuilder::on(area)
+        .margin_top(top)
+        .margin_right(CR)
+        .y_label_area_size(CL)
+        .x_label_area_size(CB)
+        .build_cartesian_2d(Categories::new(categories.len()), y)?;
+    let name = |v: &f64| {
+        categories
+            .get(v.floor().max(0.0) as usize)
+            .cloned()
+            .unwrap_or_default()
+    };
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .light_line_style(TRANSPARENT)
+        .bold_line_style(GRID)
+        .y_labels(6)
+        .x_label_formatter(&name)
+        .y_label_formatter(&|v| fmt_num(*v))
+        .x_desc(x_label)
+        .y_desc(y_label)
+        .label_style(font(11))
+        .axis_desc_style(font(11))
+        .draw()?;
+    Ok(chart)
+}
+
+/// The chart's legend row (series, then reference lines) and its band.
+fn chart_extras(
+    body: &Area<'_>,
+    chart: &mut CategoryChart<'_, '_>,
+    ch: &Chart,
+    bars: bool,
+) -> Result<(), FigureError> {
+    if let Some((a, b, label)) = &ch.band {
+        let m = ch.categories.len().max(1) as f64;
+        chart.draw_series(std::iter::once(Rectangle::new(
+            [(0.0, *a), (m, *b)],
+            BAND.mix(0.15).filled(),
+        )))?;
+        chart.draw_series(std::iter::once(Text::new(
+            label.clone(),
+            (m - 0.02, *b),
+            font(11).color(&MUTED).pos(Pos::new(HPos::Right, VPos::Top)),
+        )))?;
+    }
+    let mut items: Vec<(&str, RGBColor, Key)> = ch
         .series
         .iter()
         .map(|s| {
             let key = match (bars, s.dashed) {
                 (true, _) => Key::Bar,
                 (false, true) => Key::Marker,
-                (false, false) => Key::Line(None),
+                (false, false) => Key::Line { dashed: false },
             };
             (s.name.as_str(), s.color, key)
         })
         .collect();
     for l in &ch.lines {
-        items.push((l.label.as_str(), l.color, Key::Line(Some("6,3"))));
+        items.push((l.label.as_str(), l.color, Key::Line { dashed: true }));
     }
-    legend(out, CL, 42.0, &items);
-}
-
-fn category_labels(out: &mut String, ch: &Chart, x_of: impl Fn(usize) -> f64) {
-    for (i, c) in ch.categories.iter().enumerate() {
-        let _ = writeln!(
-            out,
-            r#"<text x="{:.1}" y="{:.1}" text-anchor="middle">{}</text>"#,
-            x_of(i),
-            CH - CB + 16.0,
-            esc(c)
-        );
-    }
+    legend_row(body, (CL as i32, LEGEND_Y), &items)
 }
 
 /// A line chart over categories (evenly spaced), with the value next to each point of the
 /// first series.
-pub fn line_chart(ch: &Chart) -> String {
-    let (lo, hi, step) = chart_range(ch);
-    let mut out = String::with_capacity(16 * 1024);
-    let (pw, ph) = chart_frame(&mut out, ch, lo, hi, step);
-    let m = ch.categories.len().max(1);
-    let x_of = |i: usize| CL + pw * (i as f64 + 0.5) / m as f64;
-    let ys = |v: f64| CT + ph - (v - lo) / (hi - lo) * ph;
-    category_labels(&mut out, ch, x_of);
-    for (si, s) in ch.series.iter().enumerate() {
-        // lines join neighbouring values only: isolated reference points stay markers
-        let mut run: Vec<(f64, f64)> = Vec::new();
-        for (i, v) in s.values.iter().enumerate() {
-            if let Some(v) = v {
-                run.push((x_of(i), ys(*v)));
-            }
-            if (v.is_none() || i + 1 == s.values.len()) && !run.is_empty() {
-                if run.len() > 1 {
-                    polyline(&mut out, &run, s.color, 1.8, s.dashed.then_some("5,3"));
+pub fn line_chart(ch: &Chart) -> Result<String, FigureError> {
+    render(CW, CH, &ch.title, |body| {
+        let mut chart = category_chart(
+            body,
+            &ch.categories,
+            chart_range(ch),
+            (&ch.x_label, &ch.y_label),
+            CT - TITLE,
+        )?;
+        chart_extras(body, &mut chart, ch, false)?;
+        let x_of = |i: usize| i as f64 + 0.5;
+        for (si, s) in ch.series.iter().enumerate() {
+            // lines join neighbouring values only: isolated reference points stay markers
+            let mut run: Vec<(f64, f64)> = Vec::new();
+            for (i, v) in s.values.iter().enumerate() {
+                if let Some(v) = v {
+                    run.push((x_of(i), *v));
                 }
-                run.clear();
+                if (v.is_none() || i + 1 == s.values.len()) && !run.is_empty() {
+                    if run.len() > 1 {
+                        let style = s.color.stroke_width(2);
+                        if s.dashed {
+                            chart.draw_series(DashedLineSeries::new(run.clone(), 5, 3, style))?;
+                        } else {
+                            chart.draw_series(LineSeries::new(run.clone(), style))?;
+                        }
+                    }
+                    run.clear();
+                }
+            }
+            let points = s
+                .values
+                .iter()
+                .enumerate()
+                .filter_map(|(i, v)| v.map(|v| (x_of(i), v)));
+            for (x, v) in points {
+                let marker = if s.dashed {
+                    Circle::new((x, v), 3, s.color.stroke_width(2))
+                } else {
+                    Circle::new((x, v), 3, s.color.filled())
+                };
+                chart.draw_series(std::iter::once(marker))?;
+                if si == 0 {
+                    chart.draw_series(std::iter::once(Text::new(
+                        format!("{v:.2}"),
+                        (x, v),
+                        font(10)
+                            .color(&s.color)
+                            .pos(Pos::new(HPos::Center, VPos::Bottom)),
+                    )))?;
+                }
             }
         }
-        for (i, v) in s.values.iter().enumerate() {
-            let Some(v) = v else { continue };
-            let fill = if s.dashed { "white" } else { s.color };
-            let _ = writeln!(
-                out,
-                r#"<circle cx="{:.1}" cy="{:.1}" r="3.5" fill="{fill}" stroke="{}" stroke-width="1.5"/>"#,
-                x_of(i),
-                ys(*v),
-                s.color
-            );
-            if si == 0 {
-                let _ = writeln!(
-                    out,
-                    r#"<text x="{:.1}" y="{:.1}" text-anchor="middle" font-size="10" fill="{}">{v:.2}</text>"#,
-                    x_of(i),
-                    ys(*v) - 8.0,
-                    s.color
-                );
-            }
-        }
-    }
-    chart_legend(&mut out, ch, false);
-    out.push_str("</svg>\n");
-    out
+        Ok(())
+    })
 }
 
 /// Grouped bars per category, with reference lines and an optional band.
-pub fn bar_chart(ch: &Chart) -> String {
-    let (lo, hi, step) = chart_range(ch);
-    let mut out = String::with_capacity(16 * 1024);
-    let (pw, ph) = chart_frame(&mut out, ch, lo, hi, step);
-    let m = ch.categories.len().max(1);
-    let group = pw / m as f64;
-    let ns = ch.series.len().max(1);
-    let bw = group * 0.75 / ns as f64;
-    let x_of = |i: usize| CL + group * (i as f64 + 0.5);
-    let ys = |v: f64| CT + ph - (v - lo) / (hi - lo) * ph;
-    category_labels(&mut out, ch, x_of);
-    for (si, s) in ch.series.iter().enumerate() {
-        for (i, v) in s.values.iter().enumerate() {
-            let Some(v) = v else { continue };
-            let x = x_of(i) - group * 0.375 + si as f64 * bw;
-            let y = ys(v.max(lo));
-            let _ = writeln!(
-                out,
-                r#"<rect x="{x:.1}" y="{y:.1}" width="{:.1}" height="{:.1}" fill="{}"/>"#,
-                (bw - 1.0).max(0.5),
-                (CT + ph - y).max(0.0),
-                s.color
-            );
-            if ns <= 2 && m <= 12 {
-                let _ = writeln!(
-                    out,
-                    r#"<text x="{:.1}" y="{:.1}" text-anchor="middle" font-size="9">{}</text>"#,
-                    x + bw / 2.0,
-                    y - 3.0,
-                    label_num(*v)
-                );
+pub fn bar_chart(ch: &Chart) -> Result<String, FigureError> {
+    render(CW, CH, &ch.title, |body| {
+        let y = chart_range(ch);
+        let mut chart = category_chart(
+            body,
+            &ch.categories,
+            y.clone(),
+            (&ch.x_label, &ch.y_label),
+            CT - TITLE,
+        )?;
+        chart_extras(body, &mut chart, ch, true)?;
+        let m = ch.categories.len().max(1);
+        let ns = ch.series.len().max(1);
+        let bw = 0.75 / ns as f64;
+        for (si, s) in ch.series.iter().enumerate() {
+            for (i, v) in s.values.iter().enumerate() {
+                let Some(v) = *v else { continue };
+                let x = i as f64 + 0.125 + si as f64 * bw;
+                let top = v.max(y.start);
+                chart.draw_series(std::iter::once(Rectangle::new(
+                    [(x, y.start), (x + bw * 0.95, top)],
+                    s.color.filled(),
+                )))?;
+                if ns <= 2 && m <= 12 {
+                    chart.draw_series(std::iter::once(Text::new(
+                        label_num(v),
+                        (x + bw / 2.0, top),
+                        font(9).pos(Pos::new(HPos::Center, VPos::Bottom)),
+                    )))?;
+                }
             }
         }
-    }
-    for l in &ch.lines {
-        let y = ys(l.value);
-        let _ = writeln!(
-            out,
-            r#"<line x1="{CL}" y1="{y:.1}" x2="{:.1}" y2="{y:.1}" stroke="{}" stroke-width="1.4" stroke-dasharray="6,3"/>"#,
-            CL + pw,
-            l.color
-        );
-    }
-    chart_legend(&mut out, ch, true);
-    out.push_str("</svg>\n");
-    out
+        for l in &ch.lines {
+            chart.draw_series(DashedLineSeries::new(
+                [(0.0, l.value), (m as f64, l.value)],
+                6,
+                3,
+                l.color.stroke_width(1),
+            ))?;
+        }
+        Ok(())
+    })
 }
 
 /// One series of a box chart: the values of each category.
 #[derive(Debug, Clone)]
 pub struct BoxSeries {
     pub name: String,
-    pub fill: &'static str,
+    pub fill: RGBColor,
     pub values: Vec<Vec<f64>>,
 }
 
@@ -559,10 +542,9 @@ pub fn box_stats(values: &[f64]) -> Option<BoxStats> {
 }
 
 /// Grouped Tukey box plots with a zero line and the number of values under each box.
-pub fn box_chart(ch: &BoxChart) -> String {
-    const W: f64 = 900.0;
-    const H: f64 = 400.0;
-    let (pw, ph) = (W - CL - CR, H - CT - CB - 14.0);
+pub fn box_chart(ch: &BoxChart) -> Result<String, FigureError> {
+    const W: u32 = 900;
+    const H: u32 = 400;
     let (mut lo, mut hi) = (0f64, 0f64);
     for s in &ch.series {
         for x in s.values.iter().flatten().filter(|x| x.is_finite()) {
@@ -570,114 +552,84 @@ pub fn box_chart(ch: &BoxChart) -> String {
             hi = hi.max(*x);
         }
     }
-    let (lo, hi, step) = tight_axis(lo, hi, 6.0);
-    let mut out = String::with_capacity(32 * 1024);
-    header(&mut out, W, H, &ch.title);
-    y_grid(&mut out, CL, pw, CT, ph, lo, hi, step);
-    let ys = |v: f64| CT + ph - (v - lo) / (hi - lo) * ph;
-    let _ = writeln!(
-        out,
-        r##"<line x1="{CL}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="#000" stroke-width="0.9"/>"##,
-        ys(0.0),
-        CL + pw,
-        ys(0.0)
-    );
-    let _ = writeln!(
-        out,
-        r##"<rect x="{CL}" y="{CT}" width="{pw:.1}" height="{ph:.1}" fill="none" stroke="#444" stroke-width="0.8"/>"##
-    );
-    let m = ch.categories.len().max(1);
-    let group = pw / m as f64;
-    let ns = ch.series.len().max(1);
-    let bw = group * 0.8 / ns as f64;
-    for (i, c) in ch.categories.iter().enumerate() {
-        let _ = writeln!(
-            out,
-            r#"<text x="{:.1}" y="{:.1}" text-anchor="middle">{}</text>"#,
-            CL + group * (i as f64 + 0.5),
-            CT + ph + 28.0,
-            esc(c)
-        );
-    }
-    for (si, s) in ch.series.iter().enumerate() {
-        for (i, vals) in s.values.iter().enumerate() {
-            let x = CL + group * (i as f64 + 0.1) + si as f64 * bw;
-            let cx = x + bw / 2.0;
-            let _ = writeln!(
-                out,
-                r##"<text x="{cx:.1}" y="{:.1}" text-anchor="middle" font-size="8" fill="#666">{}</text>"##,
-                CT + ph + 12.0,
-                vals.len()
-            );
-            let Some((q1, med, q3, wlo, whi, mean, outliers)) = box_stats(vals) else {
-                continue;
-            };
-            let bx = x + bw * 0.12;
-            let bwid = (bw * 0.76).max(1.0);
-            let _ = writeln!(
-                out,
-                r##"<line x1="{cx:.1}" y1="{:.1}" x2="{cx:.1}" y2="{:.1}" stroke="#222" stroke-width="0.9"/><line x1="{:.1}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="#222" stroke-width="0.9"/><line x1="{:.1}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="#222" stroke-width="0.9"/>"##,
-                ys(whi),
-                ys(wlo),
-                cx - bwid / 4.0,
-                ys(whi),
-                cx + bwid / 4.0,
-                ys(whi),
-                cx - bwid / 4.0,
-                ys(wlo),
-                cx + bwid / 4.0,
-                ys(wlo)
-            );
-            let _ = writeln!(
-                out,
-                r##"<rect x="{bx:.1}" y="{:.1}" width="{bwid:.1}" height="{:.1}" fill="{}" stroke="#222" stroke-width="0.9"/><line x1="{bx:.1}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="#000" stroke-width="1.6"/>"##,
-                ys(q3),
-                (ys(q1) - ys(q3)).max(0.8),
-                s.fill,
-                ys(med),
-                bx + bwid,
-                ys(med)
-            );
-            let (my, d) = (ys(mean), (bwid / 5.0).clamp(1.5, 3.5));
-            let _ = writeln!(
-                out,
-                r##"<path d="M{:.1},{:.1}L{:.1},{:.1}M{:.1},{:.1}L{:.1},{:.1}" stroke="#b00" stroke-width="1.1"/>"##,
-                cx - d,
-                my - d,
-                cx + d,
-                my + d,
-                cx - d,
-                my + d,
-                cx + d,
-                my - d
-            );
-            for o in outliers {
-                let _ = writeln!(
-                    out,
-                    r##"<circle cx="{cx:.1}" cy="{:.1}" r="1.8" fill="none" stroke="#222" stroke-width="0.8"/>"##,
-                    ys(o)
-                );
+    render(W, H, &ch.title, |body| {
+        let mut chart = category_chart(
+            body,
+            &ch.categories,
+            padded(lo, hi),
+            (&ch.x_label, &ch.y_label),
+            CT - TITLE,
+        )?;
+        let y = chart.y_range();
+        let m = ch.categories.len().max(1) as f64;
+        chart.draw_series(std::iter::once(PathElement::new(
+            vec![(0.0, 0.0), (m, 0.0)],
+            BLACK.stroke_width(1),
+        )))?;
+        let ns = ch.series.len().max(1);
+        let bw = 0.8 / ns as f64;
+        for (si, s) in ch.series.iter().enumerate() {
+            for (i, vals) in s.values.iter().enumerate() {
+                let x = i as f64 + 0.1 + si as f64 * bw;
+                let cx = x + bw / 2.0;
+                // the number of values, under the box at the bottom of the plot
+                chart.draw_series(std::iter::once(Text::new(
+                    vals.len().to_string(),
+                    (cx, y.start),
+                    font(8)
+                        .color(&MUTED)
+                        .pos(Pos::new(HPos::Center, VPos::Bottom)),
+                )))?;
+                let Some(b) = box_stats(vals) else {
+                    continue;
+                };
+                draw_box(&mut chart, (x + bw * 0.12, cx, x + bw * 0.88), &b, s.fill)?;
             }
         }
-    }
-    let _ = writeln!(
-        out,
-        r#"<text x="{:.1}" y="{:.1}" text-anchor="middle">{}</text><text transform="translate(16,{:.1}) rotate(-90)" text-anchor="middle">{}</text>"#,
-        CL + pw / 2.0,
-        H - 12.0,
-        esc(&ch.x_label),
-        CT + ph / 2.0,
-        esc(&ch.y_label)
-    );
-    let mut items: Vec<(&str, &str, Key)> = ch
-        .series
-        .iter()
-        .map(|s| (s.name.as_str(), s.fill, Key::Boxed))
-        .collect();
-    items.push(("mean", "#b00", Key::Line(None)));
-    legend(&mut out, CL, 42.0, &items);
-    out.push_str("</svg>\n");
-    out
+        let mut items: Vec<(&str, RGBColor, Key)> = ch
+            .series
+            .iter()
+            .map(|s| (s.name.as_str(), s.fill, Key::Boxed))
+            .collect();
+        items.push(("mean", MEAN, Key::Line { dashed: false }));
+        legend_row(body, (CL as i32, LEGEND_Y), &items)
+    })
+}
+
+/// One Tukey box from `x0` to `x1` around `cx`: whiskers with caps, the box, the median, the
+/// mean as a cross, the outliers as circles.
+fn draw_box(
+    chart: &mut CategoryChart<'_, '_>,
+    (x0, cx, x1): (f64, f64, f64),
+    &(q1, med, q3, wlo, whi, mean, ref outliers): &BoxStats,
+    fill: RGBColor,
+) -> Result<(), FigureError> {
+    let line = FRAME.stroke_width(1);
+    let cap = (x1 - x0) / 4.0;
+    chart.draw_series([
+        PathElement::new(vec![(cx, wlo), (cx, whi)], line),
+        PathElement::new(vec![(cx - cap, whi), (cx + cap, whi)], line),
+        PathElement::new(vec![(cx - cap, wlo), (cx + cap, wlo)], line),
+    ])?;
+    chart.draw_series([
+        Rectangle::new([(x0, q1), (x1, q3)], fill.filled()),
+        Rectangle::new([(x0, q1), (x1, q3)], line),
+    ])?;
+    chart.draw_series(std::iter::once(PathElement::new(
+        vec![(x0, med), (x1, med)],
+        BLACK.stroke_width(2),
+    )))?;
+    chart.draw_series(std::iter::once(
+        EmptyElement::at((cx, mean))
+            + PathElement::new(vec![(-3, -3), (3, 3)], MEAN.stroke_width(1))
+            + PathElement::new(vec![(-3, 3), (3, -3)], MEAN.stroke_width(1)),
+    ))?;
+    chart.draw_series(
+        outliers
+            .iter()
+            .map(|&o| Circle::new((cx, o), 2, FRAME.stroke_width(1))),
+    )?;
+    Ok(())
 }
 
 #[cfg(test)]
@@ -686,7 +638,7 @@ mod tests {
 
     /// Every element is closed: counts `<x` openings against `</x>` and `/>` closings.
     pub(crate) fn assert_well_formed(svg: &str) {
-        assert!(svg.starts_with("<svg xmlns=\"http://www.w3.org/2000/svg\""));
+        assert!(svg.starts_with("<svg ") && svg.contains(r#"xmlns="http://www.w3.org/2000/svg""#));
         assert!(svg.trim_end().ends_with("</svg>"));
         let opens = svg.matches('<').count() - svg.matches("</").count();
         let closes = svg.matches("</").count() + svg.matches("/>").count();
@@ -695,6 +647,13 @@ mod tests {
             !svg.contains("NaN") && !svg.contains("inf"),
             "non-finite coordinate"
         );
+    }
+
+    /// How many `<tag` elements carry `attr`.
+    fn count(svg: &str, tag: &str, attr: &str) -> usize {
+        svg.split('<')
+            .filter(|e| e.starts_with(tag) && e.contains(attr))
+            .count()
     }
 
     fn chart() -> Chart {
@@ -706,13 +665,13 @@ mod tests {
             series: vec![
                 Series {
                     name: "ours".into(),
-                    color: "#d62728",
+                    color: RGBColor(0xd6, 0x27, 0x28),
                     values: vec![Some(20.0), None, Some(35.5)],
                     dashed: false,
                 },
                 Series {
                     name: "paper".into(),
-                    color: "#555",
+                    color: RGBColor(0x55, 0x55, 0x55),
                     values: vec![Some(30.0), Some(31.0), None],
                     dashed: true,
                 },
@@ -720,7 +679,7 @@ mod tests {
             lines: vec![RefLine {
                 label: "paper overall".into(),
                 value: 33.9,
-                color: "#000",
+                color: BLACK,
             }],
             band: Some((23.5, 48.8, "paper range".into())),
         }
@@ -728,25 +687,37 @@ mod tests {
 
     #[test]
     fn charts_are_well_formed() {
-        let b = bar_chart(&chart());
+        let b = bar_chart(&chart()).unwrap();
         assert_well_formed(&b);
-        assert!(b.contains("MAE &lt;per&gt; subject"));
-        // 2 + 2 bars (None skipped) plus the background, frame, band and 2 legend swatches
-        assert_eq!(b.matches("<rect").count(), 4 + 1 + 1 + 1 + 2);
-        let l = line_chart(&chart());
+        let texts = exo_svg::texts(&b);
+        for t in [
+            "MAE &lt;per&gt; subject",
+            "s01",
+            "s03",
+            "paper range",
+            "35.5",
+            "N",
+        ] {
+            assert!(texts.contains(&t), "{t}: {texts:?}");
+        }
+        // 2 bars each (None skipped) and a legend swatch
+        assert_eq!(count(&b, "rect", r##"fill="#D62728""##), 2 + 1);
+        assert_eq!(count(&b, "rect", r##"fill="#555555""##), 2 + 1);
+        let l = line_chart(&chart()).unwrap();
         assert_well_formed(&l);
         // 4 points and the reference series' legend marker
         assert_eq!(l.matches("<circle").count(), 4 + 1);
-        // no line bridges a gap: only the two neighbouring reference points are joined
-        assert_eq!(l.matches("<polyline").count(), 1);
-        assert!(l.contains(">35.50<"));
+        // no line bridges a gap: "ours" has no neighbours, so only its legend key is a line
+        assert_eq!(count(&l, "polyline", r##"stroke="#D62728""##), 1);
+        assert!(count(&l, "polyline", r##"stroke="#555555""##) >= 1);
+        assert!(exo_svg::texts(&l).contains(&"35.50"));
         // empty charts do not produce NaN
         let mut c = chart();
         c.series.clear();
         c.lines.clear();
         c.band = None;
-        assert_well_formed(&line_chart(&c));
-        assert_well_formed(&bar_chart(&c));
+        assert_well_formed(&line_chart(&c).unwrap());
+        assert_well_formed(&bar_chart(&c).unwrap());
     }
 
     #[test]
@@ -768,39 +739,38 @@ mod tests {
             series: vec![
                 BoxSeries {
                     name: "predicted − measured".into(),
-                    fill: "#555",
+                    fill: RGBColor(0x55, 0x55, 0x55),
                     values: vec![v.clone(), vec![]],
                 },
                 BoxSeries {
                     name: "predicted − switch".into(),
-                    fill: "#ccc",
+                    fill: RGBColor(0xcc, 0xcc, 0xcc),
                     values: vec![vec![-0.1, 0.2], vec![0.05]],
                 },
             ],
         };
-        let svg = box_chart(&ch);
+        let svg = box_chart(&ch).unwrap();
         assert_well_formed(&svg);
-        assert!(svg.contains("Δt &lt;walking&gt;"));
-        // 3 boxes (the empty sample has none) + background + frame + 2 legend swatches
-        assert_eq!(svg.matches("<rect").count(), 3 + 2 + 2);
+        let texts = exo_svg::texts(&svg);
+        for t in ["Δt &lt;walking&gt;", "s01", "all", "10", "0", "mean"] {
+            assert!(texts.contains(&t), "{t}: {texts:?}");
+        }
+        // one box (the empty sample has none) + its legend swatch; two boxes + swatch
+        assert_eq!(count(&svg, "rect", r##"fill="#555555""##), 1 + 1);
+        assert_eq!(count(&svg, "rect", r##"fill="#CCCCCC""##), 2 + 1);
         assert_eq!(svg.matches("<circle").count(), 1); // the outlier
-        assert!(svg.contains(">10</text>") && svg.contains(">0</text>"));
     }
 
     #[test]
-    fn simplify_keeps_spikes() {
-        let p: Vec<(f64, f64)> = (0..1000)
-            .map(|i| (i as f64, if i == 500 { 80.0 } else { 0.0 }))
-            .collect();
-        let q = simplify(&p, 0.3);
-        assert!(q.len() <= 5, "{}", q.len());
-        assert!(q.contains(&(500.0, 80.0)));
-    }
-
-    #[test]
-    fn nice_steps() {
-        assert_eq!(nice_step(30.0, 10.0), 2.0);
-        assert_eq!(nice_step(900.0, 2.0), 500.0);
-        assert_eq!(value_axis(0.0, 0.0, 5.0), (0.0, 1.0, 0.2));
+    fn ranges_are_padded_and_never_empty() {
+        assert_eq!(padded(0.0, 100.0), -4.0..104.0);
+        assert_eq!(padded(5.0, 5.0), 5.0..6.0);
+        assert_eq!(padded(f64::NAN, 1.0), 0.0..1.0);
+        let mut c = chart();
+        c.series.clear();
+        c.lines.clear();
+        c.band = None;
+        assert_eq!(chart_range(&c), 0.0..1.0);
+        assert!((chart_range(&chart()).end - 48.8 * 1.08).abs() < 1e-9);
     }
 }

@@ -20,7 +20,7 @@ fn json(p: &Path) -> serde_json::Value {
 fn check_svg(p: &Path) {
     let s = read(p);
     assert!(
-        s.starts_with("<svg xmlns=\"http://www.w3.org/2000/svg\""),
+        s.starts_with("<svg ") && s.contains(r#"xmlns="http://www.w3.org/2000/svg""#),
         "{}",
         p.display()
     );
@@ -287,16 +287,14 @@ fn switch_column_gives_the_switch_timing_section() {
         check_svg(&out.join(f));
         let svg = read(&out.join(f));
         // one box group per subject and one for all; all three comparisons in the legend
-        assert!(
-            svg.contains(">all</text>") && svg.contains(">s01</text>"),
-            "{f}"
-        );
-        assert!(svg.contains("measured onset − switch"), "{f}");
+        let texts = exo_svg::texts(&svg);
+        assert!(texts.contains(&"all") && texts.contains(&"s01"), "{f}");
+        assert!(texts.contains(&"measured onset − switch"), "{f}");
     }
     let csv = read(&out.join("frames_s01_t03.csv"));
     assert!(csv.lines().next().unwrap().ends_with(",assist_switch"));
     let trace = read(&out.join("trace.svg"));
-    assert!(trace.contains(">switch<"));
+    assert!(exo_svg::texts(&trace).contains(&"switch"));
 }
 
 #[test]

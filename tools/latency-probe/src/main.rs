@@ -339,12 +339,12 @@ fn report(chain: &Chain, horizon: u32, args: &Args, active: Option<&Active>) -> 
         println!("report written to {}", p.display());
     }
     if let Some(p) = &args.histogram {
-        let panels: Vec<String> = Hop::ALL
+        let panels: Vec<_> = Hop::ALL
             .iter()
-            .map(|&h| svg::histogram(h.name(), chain.samples(h).histogram(), 360.0, 180.0))
+            .map(|&h| (h.name(), chain.samples(h).histogram()))
             .collect();
-        std::fs::write(p, svg::grid(&panels, 3, 360.0, 180.0))
-            .with_context(|| format!("writing {}", p.display()))?;
+        let figure = svg::histograms(&panels, 3, 360, 180).context("drawing the histograms")?;
+        std::fs::write(p, figure).with_context(|| format!("writing {}", p.display()))?;
         println!("histograms written to {}", p.display());
     }
     Ok(())

@@ -330,7 +330,25 @@ mod tests {
         }
         let svg = svg::plot_trial(&ds.subjects[0].trials[0], "s01 — t01", None, None).unwrap();
         assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"));
-        assert_eq!(svg.matches("<polyline").count(), 6 + 4 * 3);
+        // six force traces, and per IMU panel three axes drawn and keyed
+        assert_eq!(
+            svg.matches(r##"<polyline fill="none" opacity="1" stroke="#1F5FA8""##)
+                .count(),
+            6
+        );
+        assert_eq!(svg.matches(r##"stroke="#D62728""##).count(), 4 * 2);
+        let texts = exo_svg::texts(&svg);
+        for t in [
+            "left heel",
+            "right toe",
+            "m/s²",
+            "rad/s",
+            "time (s)",
+            "x",
+            "z",
+        ] {
+            assert!(texts.contains(&t), "{t}: {texts:?}");
+        }
         assert!(svg::plot_trial(&ds.subjects[0].trials[0], "x", Some(9.0), Some(12.0)).is_err());
         let _ = std::fs::remove_dir_all(&dir);
     }

@@ -1,30 +1,35 @@
-//! A hand-written SVG figure of one trial, like the paper's Fig. 7: the six insole forces
-//! (left heel, mid, toe, right heel, mid, toe) stacked on top, the IMU signals of each site
-//! under them, all on one time axis. Plain polylines, axes and labels: renders anywhere.
-
-use std::fmt::Write as _;
+//! The figure of one trial, like the paper's Fig. 7: the six insole forces (left heel, mid,
+//! toe, right heel, mid, toe) stacked on top, the IMU signals of each site under them, all on
+//! one time axis (through `plotters`, [`exo_svg`]).
 
 use anyhow::{Result, bail};
 use exo_shared::dataset::{IMU_SUFFIXES, Trial};
 use exo_shared::{FEET, MAX_CELLS, cell, side};
-use exo_svg::{decimate, esc, fmt_num, nice_step, polyline, simplify};
+use exo_svg::plotters::prelude::*;
+use exo_svg::{Area, FigureError, GRID, Key, MUTED, bold, fmt_num, font, legend_row, render, thin};
 
-const WIDTH: f64 = 1200.0;
-const LEFT: f64 = 78.0;
-const RIGHT: f64 = 128.0;
-const TOP: f64 = 46.0;
-const FORCE_H: f64 = 62.0;
-const IMU_H: f64 = 112.0;
-const GAP: f64 = 10.0;
-const BOTTOM: f64 = 44.0;
-const FORCE_COLOR: &str = "#1f5fa8";
-const AXIS_COLORS: [&str; 3] = ["#d62728", "#2ca02c", "#1f77b4"];
+const WIDTH: u32 = 1200;
+const LEFT: u32 = 78;
+const RIGHT: u32 = 128;
+/// The figure's title takes this much of [`TOP`].
+const TITLE: u32 = 32;
+const TOP: u32 = 46;
+const FORCE_H: u32 = 62;
+const IMU_H: u32 = 112;
+const GAP: u32 = 10;
+const BOTTOM: u32 = 44;
+const FORCE_COLOR: RGBColor = RGBColor(0x1f, 0x5f, 0xa8);
+const AXIS_COLORS: [RGBColor; 3] = [
+    RGBColor(0xd6, 0x27, 0x28),
+    RGBColor(0x2c, 0xa0, 0x2c),
+    RGBColor(0x1f, 0x77, 0xb4),
+];
 
 struct Panel {
     label: String,
     unit: &'static str,
-    series: Vec<(String, &'static str, Vec<f64>)>,
-    height: f64,
+    series: Vec<(String, RGBColor, Vec<f64>)>,
+    height: u32,
 }
 
 /// The SVG text of `trial` between `from_s` and `to_s` (defaults: the whole trial).
@@ -91,124 +96,81 @@ pub fn plot_trial(
         }
     }
 
-    let plot_w = WIDTH - LEFT - RIGHT;
-    let height = TOP + panels.iter().map(|p| p.height + GAP).sum::<f64>() + BOTTOM;
-    let xs = |t: f64| LEFT + (t - t0) / (t1 - t0) * plot_w;
-    let mut out = String::with_capacity(64 * 1024);
-    let _ = writeln!(
-        out,
-        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{WIDTH}" height="{height:.0}" viewBox="0 0 {WIDTH} {height:.0}" font-family="Helvetica, Arial, sans-serif" font-size="11">"#
-    );
-    let _ = writeln!(out, r#"<rect width="100%" height="100%" fill="white"/>"#);
-    let _ = writeln!(
-        out,
-        r#"<text x="{LEFT}" y="24" font-size="15" font-weight="bold">{}</text>"#,
-        esc(&format!("{title}: insole forces and shank IMU signals"))
-    );
-    let t_step = nice_step(t1 - t0, 10.0);
-    let mut y = TOP;
-    for (pi, p) in panels.iter().enumerate() {
-        let h = p.height;
-        let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-        for (_, _, v) in &p.series {
-            for &x in v {
-                lo = lo.min(x);
-                hi = hi.max(x);
-            }
+    let plot_w = (WIDTH - LEFT - RIGHT) as usize;
+    let height = TOP + panels.iter().map(|p| p.height + GAP).sum::<u32>() + BOTTOM;
+    let title = format!("{title}: insole forces and shank IMU signals");
+    Ok(render(WIDTH, height, &title, |body| {
+        // one row per panel; the last one also holds the time axis
+        let mut rest = body.margin(TOP - TITLE, 0, 0, 0);
+        for (pi, p) in panels.iter().enumerate() {
+            let last = pi + 1 == panels.len();
+            let (area, below) =
+                rest.split_vertically(p.height + GAP + if last { BOTTOM } else { 0 });
+            draw_panel(&area, p, &ts, (t0, t1), plot_w, last)?;
+            rest = below;
         }
-        if p.unit == "N" {
-            lo = lo.min(0.0);
+        Ok(())
+    })?)
+}
+
+/// One panel of the trial plot: its series over `t0..t1`, grid, value axis, label and unit at
+/// the right, the legend of its series under them; the time axis when `last`.
+fn draw_panel(
+    area: &Area<'_>,
+    p: &Panel,
+    ts: &[f64],
+    (t0, t1): (f64, f64),
+    plot_w: usize,
+    last: bool,
+) -> Result<(), FigureError> {
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for (_, _, v) in &p.series {
+        for &x in v {
+            lo = lo.min(x);
+            hi = hi.max(x);
         }
-        if !lo.is_finite() || !hi.is_finite() {
-            (lo, hi) = (0.0, 1.0);
-        } else if hi <= lo {
-            hi = lo + 1.0;
-        }
-        let step = nice_step(hi - lo, if h > 80.0 { 4.0 } else { 2.0 });
-        let lo = (lo / step).floor() * step;
-        let hi = (hi / step).ceil() * step;
-        let ys = |v: f64| y + h - (v - lo) / (hi - lo) * h;
-        // frame, grid and ticks
-        let _ = writeln!(
-            out,
-            r##"<rect x="{LEFT}" y="{y:.1}" width="{plot_w:.1}" height="{h:.1}" fill="none" stroke="#444" stroke-width="0.8"/>"##
-        );
-        let mut tk = (t0 / t_step).ceil() * t_step;
-        while tk <= t1 + 1e-9 {
-            let x = xs(tk);
-            let _ = writeln!(
-                out,
-                r##"<line x1="{x:.1}" y1="{y:.1}" x2="{x:.1}" y2="{:.1}" stroke="#ddd" stroke-width="0.6"/>"##,
-                y + h
-            );
-            if pi + 1 == panels.len() {
-                let _ = writeln!(
-                    out,
-                    r#"<text x="{x:.1}" y="{:.1}" text-anchor="middle">{}</text>"#,
-                    y + h + 14.0,
-                    fmt_num(tk)
-                );
-            }
-            tk += t_step;
-        }
-        let mut v = lo;
-        while v <= hi + step * 1e-6 {
-            let yy = ys(v);
-            let _ = writeln!(
-                out,
-                r##"<line x1="{LEFT}" y1="{yy:.1}" x2="{:.1}" y2="{yy:.1}" stroke="#eee" stroke-width="0.6"/>"##,
-                LEFT + plot_w
-            );
-            let _ = writeln!(
-                out,
-                r#"<text x="{:.1}" y="{:.1}" text-anchor="end">{}</text>"#,
-                LEFT - 4.0,
-                yy + 4.0,
-                fmt_num(v)
-            );
-            v += step;
-        }
-        // label
-        let _ = writeln!(
-            out,
-            r##"<text x="{:.1}" y="{:.1}" font-weight="bold">{}</text><text x="{:.1}" y="{:.1}" fill="#555">{}</text>"##,
-            LEFT + plot_w + 8.0,
-            y + 14.0,
-            esc(&p.label),
-            LEFT + plot_w + 8.0,
-            y + 28.0,
-            esc(p.unit)
-        );
-        // series
-        for (si, (name, color, vals)) in p.series.iter().enumerate() {
-            let px: Vec<(f64, f64)> = decimate(&ts, vals, plot_w as usize)
-                .into_iter()
-                .map(|(x, v)| (xs(x), ys(v)))
-                .collect();
-            polyline(&mut out, &simplify(&px, 0.35), color, 1.0, None);
-            if !name.is_empty() {
-                let ly = y + 44.0 + 13.0 * si as f64;
-                let lx = LEFT + plot_w + 8.0;
-                let _ = writeln!(
-                    out,
-                    r#"<line x1="{lx:.1}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="{color}" stroke-width="2"/><text x="{:.1}" y="{:.1}">{}</text>"#,
-                    ly - 4.0,
-                    lx + 16.0,
-                    ly - 4.0,
-                    lx + 20.0,
-                    ly,
-                    esc(name)
-                );
-            }
-        }
-        y += h + GAP;
     }
-    let _ = writeln!(
-        out,
-        r#"<text x="{:.1}" y="{:.1}" text-anchor="middle">time (s)</text>"#,
-        LEFT + plot_w / 2.0,
-        y + 26.0
-    );
-    out.push_str("</svg>\n");
-    Ok(out)
+    if p.unit == "N" {
+        lo = lo.min(0.0);
+    }
+    if !lo.is_finite() || !hi.is_finite() {
+        (lo, hi) = (0.0, 1.0);
+    } else if hi <= lo {
+        hi = lo + 1.0;
+    }
+    let mut chart = ChartBuilder::on(area)
+        .margin_bottom(GAP)
+        .margin_right(RIGHT)
+        .y_label_area_size(LEFT)
+        .x_label_area_size(if last { BOTTOM } else { 0 })
+        .build_cartesian_2d(t0..t1, lo..hi)?;
+    chart
+        .configure_mesh()
+        .x_labels(10)
+        .y_labels(if p.height > 80 { 5 } else { 3 })
+        .x_desc(if last { "time (s)" } else { "" })
+        .light_line_style(TRANSPARENT)
+        .bold_line_style(GRID)
+        .x_label_formatter(&|v| fmt_num(*v))
+        .y_label_formatter(&|v| fmt_num(*v))
+        .label_style(font(11))
+        .draw()?;
+    let px = chart.plotting_area().dim_in_pixel();
+    for (_, color, vals) in &p.series {
+        let pts = thin(ts, vals, (&(t0..t1), &(lo..hi)), px);
+        chart.draw_series(LineSeries::new(pts, color.stroke_width(1)))?;
+    }
+    let x = LEFT as i32 + plot_w as i32 + 8;
+    area.draw(&Text::new(p.label.clone(), (x, 4), bold(11)))?;
+    area.draw(&Text::new(p.unit, (x, 18), font(11).color(&MUTED)))?;
+    let keys: Vec<(&str, RGBColor, Key)> = p
+        .series
+        .iter()
+        .filter(|(name, _, _)| !name.is_empty())
+        .map(|(name, color, _)| (name.as_str(), *color, Key::Line { dashed: false }))
+        .collect();
+    for (i, key) in keys.iter().enumerate() {
+        legend_row(area, (x, 40 + 13 * i as i32), std::slice::from_ref(key))?;
+    }
+    Ok(())
 }

@@ -1,35 +1,149 @@
-//! SVG drawing primitives shared by the project's figure writers: `exo-sim`'s trial plots,
-//! `exo-eval`'s result figures and `exo-observe`'s latency histograms.
-//!
-//! Plain text out (no dependency, renders anywhere): escaping, tick steps, number labels, and
-//! the two reductions that keep a long trace small without losing its shape, [`decimate`]
-//! (per pixel column) and [`simplify`] (Ramer–Douglas–Peucker), then [`polyline`].
+//! What the project's figures share (`exo-sim`'s trial plot, `exo-eval`'s result figures, the
+//! latency-probe's histograms), drawn through `plotters`' SVG backend: [`render`] (a white page,
+//! a title, the drawing, the SVG text back), the typeface and palette, a row of legend keys
+//! ([`legend_row`]) and [`thin`], which keeps a long trace small without losing its peaks; tick labels
+//! ([`fmt_num`]).
 
-use std::fmt::Write as _;
+pub use plotters;
+use plotters::coord::Shift;
+use plotters::element::DashedPathElement;
+use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
 
-/// Escapes text for SVG (element text and attribute values).
-pub fn esc(s: &str) -> String {
-    s.replace('&', "&amp;")
-        .replace('<', "&lt;")
-        .replace('>', "&gt;")
-        .replace('"', "&quot;")
+/// The drawing area of a figure.
+pub type Area<'a> = DrawingArea<SVGBackend<'a>, Shift>;
+
+/// Drawing a figure failed (plotters' error, kept as the source).
+#[derive(Debug, thiserror::Error)]
+#[error("drawing the figure")]
+pub struct FigureError(#[source] Box<dyn std::error::Error + Send + Sync>);
+
+impl<E: std::error::Error + Send + Sync + 'static> From<DrawingAreaErrorKind<E>> for FigureError {
+    fn from(e: DrawingAreaErrorKind<E>) -> Self {
+        Self(Box::new(e))
+    }
 }
 
-/// A "nice" tick step (1, 2 or 5 × 10^k) for a range `span` with about `n` ticks.
-pub fn nice_step(span: f64, n: f64) -> f64 {
-    let raw = (span / n).max(1e-9);
-    let mag = 10f64.powf(raw.log10().floor());
-    let f = raw / mag;
-    let nice = if f < 1.5 {
-        1.0
-    } else if f < 3.5 {
-        2.0
-    } else if f < 7.5 {
-        5.0
-    } else {
-        10.0
-    };
-    nice * mag
+/// plotters' SVG backend writes a font's size divided by this.
+const SVG_FONT_SCALE: f64 = 1.24;
+
+/// The typeface of every figure, `size` px as rendered.
+pub fn font(size: u32) -> TextStyle<'static> {
+    (
+        "Helvetica, Arial, sans-serif",
+        f64::from(size) * SVG_FONT_SCALE,
+    )
+        .into_font()
+        .into()
+}
+
+/// [`font`] in bold.
+pub fn bold(size: u32) -> TextStyle<'static> {
+    (
+        "Helvetica, Arial, sans-serif",
+        f64::from(size) * SVG_FONT_SCALE,
+    )
+        .into_font()
+        .style(FontStyle::Bold)
+        .into()
+}
+
+/// The text of every `<text>` element of `svg`, in order (trimmed, still escaped): what a
+/// figure says, for tests and checks.
+pub fn texts(svg: &str) -> Vec<&str> {
+    svg.split("<text")
+        .skip(1)
+        .filter_map(|t| {
+            let body = &t[t.find('>')? + 1..];
+            Some(body[..body.find("</text>")?].trim())
+        })
+        .collect()
+}
+
+/// Grid lines.
+pub const GRID: RGBColor = RGBColor(0xe6, 0xe6, 0xe6);
+/// Plot frames and box outlines.
+pub const FRAME: RGBColor = RGBColor(0x44, 0x44, 0x44);
+/// Secondary text (units, counts).
+pub const MUTED: RGBColor = RGBColor(0x66, 0x66, 0x66);
+
+/// A `w` × `h` px figure: a white page with `title` (bold, at the top left; none when empty),
+/// `draw` on the area below it; returns the SVG document.
+pub fn render(
+    w: u32,
+    h: u32,
+    title: &str,
+    draw: impl FnOnce(&Area<'_>) -> Result<(), FigureError>,
+) -> Result<String, FigureError> {
+    let mut out = String::with_capacity(64 * 1024);
+    {
+        let root = SVGBackend::with_string(&mut out, (w, h)).into_drawing_area();
+        root.fill(&WHITE)?;
+        let body = if title.is_empty() {
+            root.clone()
+        } else {
+            root.draw(&Text::new(title.to_string(), (20, 10), bold(14)))?;
+            root.margin(32, 0, 0, 0)
+        };
+        draw(&body)?;
+        root.present()?;
+    }
+    Ok(out)
+}
+
+/// How a legend entry is drawn.
+#[derive(Debug, Clone, Copy)]
+pub enum Key {
+    /// A line, dashed or solid.
+    Line { dashed: bool },
+    /// A filled swatch.
+    Bar,
+    /// A filled swatch with an outline (box plots: a white box stays visible).
+    Boxed,
+    /// A hollow marker (isolated reference points).
+    Marker,
+}
+
+/// A row of legend entries from `(x, y)` (px in `area`, `y` the text's middle).
+pub fn legend_row(
+    area: &Area<'_>,
+    (x, y): (i32, i32),
+    items: &[(&str, RGBColor, Key)],
+) -> Result<(), FigureError> {
+    let mut x = x;
+    for &(label, color, key) in items {
+        match key {
+            Key::Bar => area.draw(&Rectangle::new(
+                [(x, y - 5), (x + 14, y + 4)],
+                color.filled(),
+            ))?,
+            Key::Boxed => {
+                area.draw(&Rectangle::new(
+                    [(x, y - 5), (x + 14, y + 4)],
+                    color.filled(),
+                ))?;
+                area.draw(&Rectangle::new([(x, y - 5), (x + 14, y + 4)], FRAME))?;
+            }
+            Key::Marker => area.draw(&Circle::new((x + 9, y), 3, color.stroke_width(2)))?,
+            Key::Line { dashed: false } => area.draw(&PathElement::new(
+                vec![(x, y), (x + 18, y)],
+                color.stroke_width(2),
+            ))?,
+            Key::Line { dashed: true } => area.draw(&DashedPathElement::new(
+                vec![(x, y), (x + 18, y)],
+                4,
+                3,
+                color.stroke_width(2),
+            ))?,
+        }
+        area.draw(&Text::new(
+            label.to_string(),
+            (x + 22, y),
+            font(11).pos(Pos::new(HPos::Left, VPos::Center)),
+        ))?;
+        x += 30 + (6.2 * label.chars().count() as f64) as i32;
+    }
+    Ok(())
 }
 
 /// A tick label: rounded to 3 decimals, no trailing zeros, "0" for zero (and −0).
@@ -42,6 +156,27 @@ pub fn fmt_num(v: f64) -> String {
     } else {
         format!("{r}")
     }
+}
+
+/// The points of a trace `ts`/`vs` worth drawing in a plot `w_px` × `h_px` wide showing
+/// `x` × `y`: [`decimate`]d to the pixel columns, then [`simplify`]d to within 0.35 px (a flat
+/// stretch costs a few points, a peak stays).
+pub fn thin(
+    ts: &[f64],
+    vs: &[f64],
+    (x, y): (&std::ops::Range<f64>, &std::ops::Range<f64>),
+    (w_px, h_px): (u32, u32),
+) -> Vec<(f64, f64)> {
+    let pts = decimate(ts, vs, w_px.max(1) as usize);
+    let sx = f64::from(w_px) / (x.end - x.start).abs().max(1e-12);
+    let sy = f64::from(h_px) / (y.end - y.start).abs().max(1e-12);
+    let px: Vec<(f64, f64)> = pts.iter().map(|&(t, v)| (t * sx, v * sy)).collect();
+    let keep = rdp_keep(&px, 0.35);
+    pts.into_iter()
+        .zip(keep)
+        .filter(|(_, k)| *k)
+        .map(|(q, _)| q)
+        .collect()
 }
 
 /// Keeps every point when there are few; otherwise the first, min, max and last of each of
@@ -89,8 +224,17 @@ pub fn decimate(ts: &[f64], vs: &[f64], columns: usize) -> Vec<(f64, f64)> {
 /// Ramer–Douglas–Peucker: drops the points closer than `eps` pixels to the line through their
 /// kept neighbours (flat stretches shrink to a few points, the shape stays within `eps`).
 pub fn simplify(p: &[(f64, f64)], eps: f64) -> Vec<(f64, f64)> {
+    p.iter()
+        .zip(rdp_keep(p, eps))
+        .filter(|(_, k)| *k)
+        .map(|(q, _)| *q)
+        .collect()
+}
+
+/// Which points of `p` [`simplify`] keeps.
+fn rdp_keep(p: &[(f64, f64)], eps: f64) -> Vec<bool> {
     if p.len() < 3 {
-        return p.to_vec();
+        return vec![true; p.len()];
     }
     let mut keep = vec![false; p.len()];
     keep[0] = true;
@@ -116,29 +260,7 @@ pub fn simplify(p: &[(f64, f64)], eps: f64) -> Vec<(f64, f64)> {
             stack.push((best, b));
         }
     }
-    p.iter()
-        .zip(&keep)
-        .filter(|(_, k)| **k)
-        .map(|(q, _)| *q)
-        .collect()
-}
-
-/// Appends a `<polyline>` through `pts` (pixel coordinates, 0.1 px), optionally dashed
-/// (`dash` is a `stroke-dasharray`).
-pub fn polyline(out: &mut String, pts: &[(f64, f64)], color: &str, width: f64, dash: Option<&str>) {
-    let mut s = String::with_capacity(pts.len() * 12);
-    for (x, y) in pts {
-        let _ = write!(s, "{x:.1},{y:.1} ");
-    }
-    let dash = dash
-        .map(|d| format!(r#" stroke-dasharray="{}""#, esc(d)))
-        .unwrap_or_default();
-    let _ = writeln!(
-        out,
-        r#"<polyline fill="none" stroke="{}" stroke-width="{width}" stroke-linejoin="round"{dash} points="{}"/>"#,
-        esc(color),
-        s.trim_end()
-    );
+    keep
 }
 
 #[cfg(test)]
@@ -182,30 +304,46 @@ mod tests {
     }
 
     #[test]
-    fn nice_steps_and_labels() {
-        assert_eq!(nice_step(30.0, 10.0), 2.0);
-        assert_eq!(nice_step(900.0, 2.0), 500.0);
-        assert_eq!(nice_step(8.0, 4.0), 2.0);
+    fn labels_and_thinning() {
         assert_eq!(fmt_num(-0.0001), "0");
         assert_eq!(fmt_num(2.0), "2");
         assert_eq!(fmt_num(0.12345), "0.123");
+        let ts: Vec<f64> = (0..3000).map(|i| i as f64 * 0.01).collect();
+        let mut vs = vec![0.0; ts.len()];
+        vs[1234] = 500.0;
+        let t = thin(&ts, &vs, (&(0.0..30.0), &(0.0..600.0)), (1000, 80));
+        assert!(t.len() < 20, "{}", t.len());
+        assert!(t.contains(&(ts[1234], 500.0)), "the peak stays");
+        assert_eq!((t[0], *t.last().unwrap()), ((0.0, 0.0), (ts[2999], 0.0)));
     }
 
     #[test]
-    fn text_and_polylines_are_escaped() {
-        assert_eq!(esc(r#"a<b & "c">"#), "a&lt;b &amp; &quot;c&quot;&gt;");
-        let mut s = String::new();
-        polyline(
-            &mut s,
-            &[(1.0, 2.04), (3.0, 4.06)],
-            "#123456",
-            1.5,
-            Some("5,3"),
-        );
+    fn a_figure_is_one_escaped_svg_document() {
+        let svg = render(200, 100, "a<b & c", |area| {
+            legend_row(
+                area,
+                (10, 10),
+                &[
+                    ("line", RED, Key::Line { dashed: false }),
+                    ("dashed", RED, Key::Line { dashed: true }),
+                    ("bar", BLUE, Key::Bar),
+                    ("box", WHITE, Key::Boxed),
+                    ("marker", BLACK, Key::Marker),
+                ],
+            )
+        })
+        .unwrap();
+        assert!(svg.starts_with("<svg ") && svg.contains(r#"xmlns="http://www.w3.org/2000/svg""#));
+        assert!(svg.trim_end().ends_with("</svg>"));
+        assert!(!svg.contains("a<b"));
         assert_eq!(
-            s,
-            "<polyline fill=\"none\" stroke=\"#123456\" stroke-width=\"1.5\" \
-             stroke-linejoin=\"round\" stroke-dasharray=\"5,3\" points=\"1.0,2.0 3.0,4.1\"/>\n"
+            texts(&svg),
+            ["a&lt;b &amp; c", "line", "dashed", "bar", "box", "marker"]
         );
+        assert!(
+            svg.contains(r#"font-size="14""#),
+            "sizes as rendered: {svg}"
+        );
+        assert_eq!(svg.matches("<circle").count(), 1);
     }
 }
