@@ -32,6 +32,7 @@ pub mod dataset;
 pub mod hash;
 pub mod logging;
 pub mod payload;
+pub mod pty;
 pub mod raw;
 pub mod ready;
 pub mod recording;

@@ -1,6 +1,7 @@
 //! A software model of the motor board on a pseudo-terminal.
 //!
-//! [`Emulator::spawn`] creates a pty pair; the emulator thread owns the master side and
+//! [`Emulator::spawn`] creates a pty pair; the emulator thread ([`exo_shared::pty`]) owns the
+//! master side and
 //! implements the board end of `docs/board-protocol.md`, and the host opens the returned slave
 //! path with the ordinary serial driver, exactly like `/dev/ttyUSB0`. The emulator:
 //!
@@ -21,23 +22,19 @@
 //! The handle stops the thread (torque zero) when dropped.
 
 use std::collections::VecDeque;
-use std::io::{self, Read, Write};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::io::Write;
 use std::sync::{Arc, Mutex, MutexGuard};
-use std::thread::JoinHandle;
 use std::time::Duration;
 
 use serialport::{SerialPort, TTYPort};
 
 use exo_shared::clock;
+use exo_shared::pty::{self, PtyError};
 
 use crate::protocol::{
     self, Ack, Assist, BoardConfig, Decoder, DecoderStats, Message, MotorEvent, RawFrame, Status,
     assist_flags, board_state, fault_bits, msg_type, side_mask, status,
 };
-
-/// `TTYPort::pair()` is not thread-safe: every pair in this process is made under this lock.
-static PAIR_LOCK: Mutex<()> = Mutex::new(());
 
 /// Fault injection (0 = off for every field).
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
@@ -139,12 +136,8 @@ pub struct BoardSnapshot {
 /// Why the emulator could not start.
 #[derive(Debug, thiserror::Error)]
 pub enum EmulatorError {
-    #[error("cannot create a pseudo-terminal pair: {0}")]
-    Pty(#[source] serialport::Error),
-    #[error("the pseudo-terminal slave has no path")]
-    NoSlavePath,
-    #[error("cannot start the emulator thread: {0}")]
-    Thread(#[source] io::Error),
+    #[error(transparent)]
+    Pty(#[from] PtyError),
 }
 
 /// Motor-log entries kept (the oldest are dropped beyond this).
@@ -165,7 +158,6 @@ struct Inner {
 }
 
 struct Shared {
-    stop: AtomicBool,
     inner: Mutex<Inner>,
 }
 
@@ -182,30 +174,22 @@ pub struct Emulator;
 impl Emulator {
     /// Starts an emulated board. Returns its handle and the pty slave path the host opens.
     pub fn spawn(config: EmulatorConfig) -> Result<(EmulatorHandle, String), EmulatorError> {
-        let (master, slave) = {
-            let _guard = PAIR_LOCK.lock().unwrap_or_else(|e| e.into_inner());
-            TTYPort::pair().map_err(EmulatorError::Pty)?
-        };
-        let path = slave.name().ok_or(EmulatorError::NoSlavePath)?;
+        let (master, slave, path) = pty::pair()?;
         let offset_ns = config
             .board_clock_offset_ns
             .unwrap_or_else(|| clock::now_ns().saturating_sub(1_000_000_000));
         let shared = Arc::new(Shared {
-            stop: AtomicBool::new(false),
             inner: Mutex::new(Inner {
                 faults: config.faults,
                 ..Inner::default()
             }),
         });
         let board = Board::new(config, offset_ns, master, slave, shared.clone());
-        let thread = std::thread::Builder::new()
-            .name("board-emulator".into())
-            .spawn(move || board.run())
-            .map_err(EmulatorError::Thread)?;
+        let thread = pty::Thread::spawn("board-emulator", board)?;
         Ok((
             EmulatorHandle {
                 shared,
-                thread: Some(thread),
+                thread,
                 slave_path: path.clone(),
                 offset_ns,
             },
@@ -217,7 +201,7 @@ impl Emulator {
 /// Controls a running emulator; stops it (torque zero) when dropped.
 pub struct EmulatorHandle {
     shared: Arc<Shared>,
-    thread: Option<JoinHandle<()>>,
+    thread: pty::Thread,
     slave_path: String,
     offset_ns: u64,
 }
@@ -277,27 +261,14 @@ impl EmulatorHandle {
         self.shared.lock().reset = true;
     }
 
-    /// Stops the emulator and waits for its thread.
+    /// Stops the emulator (torque zero) and waits for its thread.
     pub fn stop(mut self) {
-        self.stop_inner();
+        self.thread.stop();
     }
 
     /// Whether the thread is still running.
     pub fn is_running(&self) -> bool {
-        self.thread.as_ref().is_some_and(|t| !t.is_finished())
-    }
-
-    fn stop_inner(&mut self) {
-        self.shared.stop.store(true, Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
-    }
-}
-
-impl Drop for EmulatorHandle {
-    fn drop(&mut self) {
-        self.stop_inner();
+        self.thread.is_running()
     }
 }
 
@@ -309,6 +280,31 @@ struct SideAssist {
     start_ns: u64,
     /// Set once the motor runs.
     end_ns: Option<u64>,
+}
+
+impl pty::Device for Board {
+    fn port(&mut self) -> &mut TTYPort {
+        &mut self.master
+    }
+
+    /// Timers (assist starts and ends, the watchdog, STATUS), injected bytes, then what
+    /// changed goes to the handle.
+    fn tick(&mut self, now: u64) -> u64 {
+        self.advance(now);
+        self.flush_injected();
+        self.publish();
+        self.next_deadline()
+    }
+
+    fn on_bytes(&mut self, bytes: &[u8], t_ns: u64) {
+        self.receive(bytes, t_ns);
+    }
+
+    /// Torque to zero when the emulator stops.
+    fn finish(&mut self) {
+        self.zero_all(clock::now_ns(), false);
+        self.publish();
+    }
 }
 
 struct Board {
@@ -372,38 +368,6 @@ impl Board {
 
     fn board_us(&self, t_host_ns: u64) -> u64 {
         t_host_ns.saturating_sub(self.offset_ns) / 1_000
-    }
-
-    fn run(mut self) {
-        let mut buf = [0u8; 256];
-        while !self.shared.stop.load(Ordering::Relaxed) {
-            let now = clock::now_ns();
-            self.tick(now);
-            self.flush_injected();
-            self.publish();
-            let deadline = self.next_deadline().max(now + 200_000);
-            let timeout = Duration::from_nanos((deadline - now).min(20 * MS));
-            let _ = self.master.set_timeout(timeout);
-            match self.master.read(&mut buf) {
-                Ok(0) => std::thread::sleep(Duration::from_millis(1)),
-                Ok(n) => {
-                    let t = clock::now_ns();
-                    self.on_bytes(&buf[..n], t);
-                }
-                Err(e)
-                    if matches!(
-                        e.kind(),
-                        io::ErrorKind::TimedOut | io::ErrorKind::Interrupted
-                    ) => {}
-                Err(e) => {
-                    tracing::trace!("emulator read: {e}");
-                    std::thread::sleep(Duration::from_millis(2));
-                }
-            }
-        }
-        let now = clock::now_ns();
-        self.zero_all(now, false);
-        self.publish();
     }
 
     fn next_deadline(&self) -> u64 {
@@ -510,7 +474,7 @@ impl Board {
         tracing::trace!(side, torque, seq, "emulated motor");
     }
 
-    fn tick(&mut self, now: u64) {
+    fn advance(&mut self, now: u64) {
         self.reset_if_requested(now);
         if self.latched() != 0 && self.sides.iter().any(Option::is_some) {
             self.zero_all(now, false);
@@ -592,7 +556,7 @@ impl Board {
         }
     }
 
-    fn on_bytes(&mut self, bytes: &[u8], now: u64) {
+    fn receive(&mut self, bytes: &[u8], now: u64) {
         let faults = self.shared.lock().faults;
         let mut clean = [0u8; 256];
         let mut n = 0;

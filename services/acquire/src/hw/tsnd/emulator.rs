@@ -1,7 +1,8 @@
 //! A software TSND151 on a pseudo-terminal.
 //!
-//! [`TsndEmulator::spawn`] creates a pty pair; a thread owns the master side and plays the
-//! sensor, and the driver opens the returned slave path exactly like `/dev/rfcomm0`. The
+//! [`TsndEmulator::spawn`] creates a pty pair; a thread ([`exo_shared::pty`]) owns the master
+//! side and plays the sensor, and the driver opens the returned slave path exactly like
+//! `/dev/rfcomm0`. The
 //! emulator:
 //!
 //! * answers the command set the driver uses (device info, set/get clock, accel+gyro method,
@@ -23,10 +24,8 @@
 //! not modelled). The handle stops the thread when dropped.
 
 use std::collections::VecDeque;
-use std::io::{self, Read, Write};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::io::Write;
 use std::sync::{Arc, Mutex, MutexGuard};
-use std::thread::JoinHandle;
 use std::time::Duration;
 
 use rand::{Rng, SeedableRng};
@@ -35,23 +34,13 @@ use rand_distr::StandardNormal;
 use serialport::{SerialPort, TTYPort};
 
 use exo_shared::clock;
+use exo_shared::pty::{self, PtyError};
 
 use super::protocol::{
     self, AccRange, AgsEvent, AgsMethod, Command, Decoder, DecoderStats, DeviceClock, DeviceInfo,
     GyroRange, Reply, TICKS_PER_DAY, state,
 };
 use crate::sim::{self, SubjectParams, TrialPlan, Walker};
-
-/// `TTYPort::pair()` is not thread-safe: every pair this module makes is made under this lock.
-/// (Other modules of the process that make pairs have their own; tests that mix them should
-/// serialise through [`pty_pair`].)
-static PAIR_LOCK: Mutex<()> = Mutex::new(());
-
-/// A pty pair made under [`PAIR_LOCK`].
-pub fn pty_pair() -> Result<(TTYPort, TTYPort), serialport::Error> {
-    let _guard = PAIR_LOCK.lock().unwrap_or_else(|e| e.into_inner());
-    TTYPort::pair()
-}
 
 /// Fault injection into data frames (0 = off for every field).
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
@@ -143,12 +132,8 @@ pub struct EmulatorStats {
 /// Why the emulator could not start.
 #[derive(Debug, thiserror::Error)]
 pub enum EmulatorError {
-    #[error("cannot create a pseudo-terminal pair: {0}")]
-    Pty(#[source] serialport::Error),
-    #[error("the pseudo-terminal slave has no path")]
-    NoSlavePath,
-    #[error("cannot start the emulator thread: {0}")]
-    Thread(#[source] io::Error),
+    #[error(transparent)]
+    Pty(#[from] PtyError),
     #[error("invalid emulator setting: {0}")]
     Config(String),
 }
@@ -162,7 +147,6 @@ struct Inner {
 }
 
 struct Shared {
-    stop: AtomicBool,
     inner: Mutex<Inner>,
 }
 
@@ -178,7 +162,7 @@ pub struct TsndEmulator;
 /// Controls a running emulator; dropping it stops the thread.
 pub struct EmulatorHandle {
     shared: Arc<Shared>,
-    thread: Option<JoinHandle<()>>,
+    thread: pty::Thread,
     path: String,
 }
 
@@ -208,16 +192,7 @@ impl EmulatorHandle {
 
     /// Stops the thread and waits for it.
     pub fn stop(&mut self) {
-        self.shared.stop.store(true, Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
-    }
-}
-
-impl Drop for EmulatorHandle {
-    fn drop(&mut self) {
-        self.stop();
+        self.thread.stop();
     }
 }
 
@@ -236,23 +211,18 @@ impl TsndEmulator {
                 cfg.drift_ppm
             )));
         }
-        let (master, slave) = pty_pair().map_err(EmulatorError::Pty)?;
-        let path = slave.name().ok_or(EmulatorError::NoSlavePath)?;
+        let (master, slave, path) = pty::pair()?;
         let shared = Arc::new(Shared {
-            stop: AtomicBool::new(false),
             inner: Mutex::new(Inner {
                 faults: cfg.faults,
                 ..Inner::default()
             }),
         });
         let sensor = Sensor::new(cfg, master, slave, shared.clone());
-        let thread = std::thread::Builder::new()
-            .name("tsnd-emulator".into())
-            .spawn(move || sensor.run())
-            .map_err(EmulatorError::Thread)?;
+        let thread = pty::Thread::spawn("tsnd-emulator", sensor)?;
         Ok(EmulatorHandle {
             shared,
-            thread: Some(thread),
+            thread,
             path,
         })
     }
@@ -336,6 +306,34 @@ struct Sensor {
 
 const MS: u64 = 1_000_000;
 
+impl pty::Device for Sensor {
+    fn port(&mut self) -> &mut TTYPort {
+        &mut self.master
+    }
+
+    /// A burst of events when one is due, then what changed goes to the handle.
+    fn tick(&mut self, now: u64) -> u64 {
+        if self.measuring && now >= self.next_burst_ns {
+            self.stream(now);
+            self.next_burst_ns = now + u64::from(self.cfg.burst_ms.max(1)) * MS;
+        }
+        self.publish();
+        if self.measuring {
+            self.next_burst_ns
+        } else {
+            now + 5 * MS
+        }
+    }
+
+    fn on_bytes(&mut self, bytes: &[u8], _t_ns: u64) {
+        self.receive(bytes);
+    }
+
+    fn finish(&mut self) {
+        self.publish();
+    }
+}
+
 impl Sensor {
     fn new(cfg: EmulatorConfig, master: TTYPort, slave: TTYPort, shared: Arc<Shared>) -> Self {
         let now = clock::now_ns();
@@ -382,40 +380,6 @@ impl Sensor {
         (self.base_host_ns as f64 + dh).max(0.0) as u64
     }
 
-    fn run(mut self) {
-        let mut buf = [0u8; 512];
-        while !self.shared.stop.load(Ordering::Relaxed) {
-            let now = clock::now_ns();
-            if self.measuring && now >= self.next_burst_ns {
-                self.stream(now);
-                self.next_burst_ns = now + u64::from(self.cfg.burst_ms.max(1)) * MS;
-            }
-            let wait = if self.measuring {
-                self.next_burst_ns
-                    .saturating_sub(clock::now_ns())
-                    .clamp(200_000, 5 * MS)
-            } else {
-                5 * MS
-            };
-            let _ = self.master.set_timeout(Duration::from_nanos(wait));
-            match self.master.read(&mut buf) {
-                Ok(0) => std::thread::sleep(Duration::from_millis(1)),
-                Ok(n) => self.on_bytes(&buf[..n]),
-                Err(e)
-                    if matches!(
-                        e.kind(),
-                        io::ErrorKind::TimedOut | io::ErrorKind::Interrupted
-                    ) => {}
-                Err(e) => {
-                    tracing::trace!("tsnd emulator read: {e}");
-                    std::thread::sleep(Duration::from_millis(2));
-                }
-            }
-            self.publish();
-        }
-        self.publish();
-    }
-
     fn publish(&mut self) {
         let mut inner = self.shared.lock();
         self.stats.decoder = self.decoder.stats();
@@ -449,7 +413,7 @@ impl Sensor {
         self.send(f.as_bytes());
     }
 
-    fn on_bytes(&mut self, bytes: &[u8]) {
+    fn receive(&mut self, bytes: &[u8]) {
         let mut cmds: [Option<Command>; 32] = [None; 32];
         let mut n = 0;
         self.decoder.feed(bytes, |f| {

@@ -10,7 +10,7 @@ use exo_shared::payload::{ImuSample, flags};
 use serialport::SerialPort;
 
 use super::driver::{RunEnd, Tsnd151, TsndConfig, TsndError, run_sensor};
-use super::emulator::{EmulatorConfig, EmulatorHandle, Faults, SentSample, TsndEmulator, pty_pair};
+use super::emulator::{EmulatorConfig, EmulatorHandle, Faults, SentSample, TsndEmulator};
 use super::protocol::{self, state};
 
 const MS: u64 = 1_000_000;
@@ -250,7 +250,7 @@ fn settings_outside_the_range_are_refused_and_explained() {
 
 #[test]
 fn a_silent_port_times_out_with_a_clear_error() {
-    let (_master, slave) = pty_pair().unwrap();
+    let (_master, slave, _) = exo_shared::pty::pair().unwrap();
     let path = slave.name().unwrap();
     let mut c = cfg();
     c.reply_timeout = Duration::from_millis(100);
