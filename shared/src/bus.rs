@@ -413,6 +413,56 @@ impl<T: Payload> Sub<T> {
     }
 }
 
+/// Files of the bus `prefix` in shared memory and in iceoryx2's directory (`/dev/shm`,
+/// `/tmp/iceoryx2`), sorted.
+pub fn bus_files(prefix: &str) -> Vec<std::path::PathBuf> {
+    use std::path::{Path, PathBuf};
+    fn walk(dir: &Path, prefix: &str, found: &mut Vec<PathBuf>) {
+        let Ok(rd) = std::fs::read_dir(dir) else {
+            return;
+        };
+        for e in rd.flatten() {
+            let p = e.path();
+            if e.file_name().to_string_lossy().starts_with(prefix) {
+                found.push(p.clone());
+            }
+            if p.is_dir() {
+                walk(&p, prefix, found);
+            }
+        }
+    }
+    let mut found = Vec::new();
+    walk(Path::new("/dev/shm"), prefix, &mut found);
+    walk(Path::new("/tmp/iceoryx2"), prefix, &mut found);
+    found.sort();
+    found
+}
+
+/// Removes the files of bus `prefix` ([`bus_files`]), node directories included; returns those
+/// that could not be removed. Only once every process of the bus is gone (and its dead nodes
+/// were cleaned through iceoryx2): never delete the files of a live node by hand.
+pub fn remove_bus_files(prefix: &str) -> Vec<std::path::PathBuf> {
+    let mut left = Vec::new();
+    for p in bus_files(prefix) {
+        let r = if p.is_dir() {
+            std::fs::remove_dir_all(&p)
+        } else {
+            std::fs::remove_file(&p)
+        };
+        match r {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => left.push(p),
+            _ => {
+                // A node's directory is named by its id, not the prefix: once its files are
+                // gone, remove it too (remove_dir refuses a directory that is not empty).
+                if let Some(dir) = p.parent().filter(|d| d.starts_with("/tmp/iceoryx2/nodes/")) {
+                    let _ = std::fs::remove_dir(dir);
+                }
+            }
+        }
+    }
+    left
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -62,9 +62,7 @@ pub fn assert_bus_clean(prefix: &str, wait: Duration) {
 /// of that prefix left.
 pub fn remove_bus_files(prefix: &str) {
     exo_testkit::remove_bus_files(prefix);
-    let socket = exo_supervisor::control::default_socket_path(prefix);
-    let _ = std::fs::remove_file(exo_supervisor::control::token_path(&socket));
-    let _ = std::fs::remove_file(socket);
+    exo_supervisor::control::remove_stale_socket(prefix);
 }
 
 /// A child process that is killed (and reaped) when dropped.

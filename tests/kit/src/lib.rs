@@ -4,8 +4,13 @@
 //! written once. The end-to-end helpers that start the workspace's binaries are `exo-tests`'
 //! (`tests/src`), built on this.
 //!
+//! [`dataset`] writes the synthetic walking dataset the training
+//! and evaluation tests share.
+//!
 //! Property tests need no shared configuration: proptest's default (256 cases) already reads
 //! `PROPTEST_CASES`.
+
+pub mod dataset;
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU32, Ordering};
@@ -112,29 +117,6 @@ impl Drop for BusPrefix {
     }
 }
 
-/// Files of the bus `prefix` in shared memory and in iceoryx2's directory.
-pub fn bus_files(prefix: &str) -> Vec<PathBuf> {
-    let mut found = Vec::new();
-    fn walk(dir: &Path, prefix: &str, found: &mut Vec<PathBuf>) {
-        let Ok(rd) = std::fs::read_dir(dir) else {
-            return;
-        };
-        for e in rd.flatten() {
-            let p = e.path();
-            if e.file_name().to_string_lossy().starts_with(prefix) {
-                found.push(p.clone());
-            }
-            if p.is_dir() {
-                walk(&p, prefix, found);
-            }
-        }
-    }
-    walk(Path::new("/dev/shm"), prefix, &mut found);
-    walk(Path::new("/tmp/iceoryx2"), prefix, &mut found);
-    found.sort();
-    found
-}
-
 /// Bus files that may outlive a test's pipeline: iceoryx2's node counter segment of the prefix
 /// (`…global_mgmt`), which the supervisor and `exo` remove only once no node of the prefix is
 /// left (a test's own observer keeps it).
@@ -143,22 +125,14 @@ pub fn is_persistent(p: &Path) -> bool {
 }
 
 /// Removes what a test's bus left in shared memory and iceoryx2's directory, node directories
-/// included (call once every process is gone). A supervisor's control socket is not the bus's:
-/// `exo_tests::remove_bus_files` and the supervisor's tests remove it too.
+/// included (call once every process is gone: [`exo_shared::bus::remove_bus_files`]). A
+/// supervisor's control socket is not the bus's: `exo_tests::remove_bus_files` and the
+/// supervisor's tests remove it too.
 pub fn remove_bus_files(prefix: &str) {
-    for p in bus_files(prefix) {
-        if p.is_dir() {
-            let _ = std::fs::remove_dir_all(&p);
-        } else {
-            let _ = std::fs::remove_file(&p);
-            // A node's directory is named by its id, not the prefix: once its files are gone,
-            // remove it too (remove_dir refuses a directory that is not empty).
-            if let Some(dir) = p.parent().filter(|d| d.starts_with("/tmp/iceoryx2/nodes/")) {
-                let _ = std::fs::remove_dir(dir);
-            }
-        }
-    }
+    let _ = exo_shared::bus::remove_bus_files(prefix);
 }
+
+pub use exo_shared::bus::bus_files;
 
 /// Whether a process with this pid exists (zombies count as gone only once reaped).
 pub fn alive(pid: i32) -> bool {

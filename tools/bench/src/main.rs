@@ -267,14 +267,8 @@ fn run(args: Args) -> anyhow::Result<()> {
 
     // Whatever happened: nothing of ours may stay on the bus.
     let stem = sys::own_prefix_stem();
-    for p in sys::bus_files(&stem) {
-        let _ = if p.is_dir() {
-            std::fs::remove_dir_all(&p)
-        } else {
-            std::fs::remove_file(&p)
-        };
-    }
-    report.leftovers = sys::bus_files(&stem)
+    let _ = exo_shared::bus::remove_bus_files(&stem);
+    report.leftovers = exo_shared::bus::bus_files(&stem)
         .iter()
         .map(|p| p.display().to_string())
         .collect();

@@ -1,7 +1,7 @@
 //! Operating-system helpers: bus prefixes and their files, child processes that cannot outlive
 //! the benchmark, and CPU time from `/proc`.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::{Child, Command};
 use std::sync::atomic::{AtomicU32, Ordering};
 
@@ -30,28 +30,6 @@ pub fn own_prefix_stem() -> String {
     format!("xb{:06x}", std::process::id() & 0xff_ffff)
 }
 
-/// Files of bus `prefix` in shared memory and in iceoryx2's directory.
-pub fn bus_files(prefix: &str) -> Vec<PathBuf> {
-    fn walk(dir: &Path, prefix: &str, found: &mut Vec<PathBuf>) {
-        let Ok(rd) = std::fs::read_dir(dir) else {
-            return;
-        };
-        for e in rd.flatten() {
-            let p = e.path();
-            if e.file_name().to_string_lossy().starts_with(prefix) {
-                found.push(p.clone());
-            } else if p.is_dir() {
-                walk(&p, prefix, found);
-            }
-        }
-    }
-    let mut found = Vec::new();
-    walk(Path::new("/dev/shm"), prefix, &mut found);
-    walk(Path::new("/tmp/iceoryx2"), prefix, &mut found);
-    found.sort();
-    found
-}
-
 /// Removes what is left of bus `prefix` once every process that used it is gone: iceoryx2
 /// keeps a global management segment per prefix by design, and a killed process leaves its
 /// node. Dead nodes are cleaned through iceoryx2 first (never delete the files of a live or
@@ -61,19 +39,9 @@ pub fn remove_bus(prefix: &str) -> Vec<PathBuf> {
     if let Err(e) = exo_supervisor::clean_dead_nodes(prefix) {
         tracing::warn!("dead-node cleanup of bus {prefix:?}: {e}");
     }
-    let mut left = Vec::new();
-    for p in bus_files(prefix) {
-        let r = if p.is_dir() {
-            std::fs::remove_dir_all(&p)
-        } else {
-            std::fs::remove_file(&p)
-        };
-        if let Err(e) = r
-            && e.kind() != std::io::ErrorKind::NotFound
-        {
-            tracing::warn!("cannot remove {}: {e}", p.display());
-            left.push(p);
-        }
+    let left = exo_shared::bus::remove_bus_files(prefix);
+    for p in &left {
+        tracing::warn!("cannot remove {}", p.display());
     }
     left
 }

@@ -324,6 +324,15 @@ pub fn default_socket_path(prefix: &str) -> PathBuf {
     runtime_dir().join(format!("{prefix}control.sock"))
 }
 
+/// Removes the default control socket of bus `prefix` and its token, as a SIGKILLed supervisor
+/// leaves them (a supervisor that stops removes its own). Only when no supervisor of the prefix
+/// runs.
+pub fn remove_stale_socket(prefix: &str) {
+    let socket = default_socket_path(prefix);
+    let _ = std::fs::remove_file(token_path(&socket));
+    let _ = std::fs::remove_file(socket);
+}
+
 /// The directory of the default socket: `$RUNTIME_DIRECTORY` (systemd's `RuntimeDirectory=`),
 /// else `$XDG_RUNTIME_DIR/exo`, else `/run/exo` if it is a directory of ours (the unit's
 /// runtime directory, seen from an operator's shell), else `/tmp/exo-<uid>`.

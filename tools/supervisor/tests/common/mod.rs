@@ -49,9 +49,7 @@ impl Drop for TempDir {
 /// its processes are gone), and the control socket and token a SIGKILLed supervisor left.
 pub fn remove_bus_files(prefix: &str) {
     exo_testkit::remove_bus_files(prefix);
-    let socket = exo_supervisor::control::default_socket_path(prefix);
-    let _ = std::fs::remove_file(exo_supervisor::control::token_path(&socket));
-    let _ = std::fs::remove_file(socket);
+    exo_supervisor::control::remove_stale_socket(prefix);
 }
 
 pub use exo_testkit::unique_prefix;
