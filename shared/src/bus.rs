@@ -273,6 +273,43 @@ pub fn waitset() -> Result<WaitSet<ipc::Service>, BusError> {
         .map_err(|e| svc_err("create waitset", "-", e))
 }
 
+/// A WaitSet on the listeners of several inputs: [`AnyOf::wait`] returns when any of them is
+/// notified or the timeout passes. The WaitSet and the subscribers belong to the caller (the
+/// attachments borrow them).
+pub struct AnyOf<'w> {
+    ws: &'w WaitSet<ipc::Service>,
+    _guards: Vec<iceoryx2::waitset::WaitSetGuard<'w, 'w, ipc::Service>>,
+}
+
+impl<'w> AnyOf<'w> {
+    /// Attaches `listeners` ([`Sub::listener`]) to `ws` (from [`waitset`]).
+    pub fn attach(
+        ws: &'w WaitSet<ipc::Service>,
+        listeners: &[&'w Listener<ipc::Service>],
+    ) -> Result<Self, BusError> {
+        let guards = listeners
+            .iter()
+            .map(|l| {
+                ws.attach_notification(*l)
+                    .map_err(|e| svc_err("attach a listener to", "the waitset", e))
+            })
+            .collect::<Result<_, _>>()?;
+        Ok(Self {
+            ws,
+            _guards: guards,
+        })
+    }
+
+    /// Sleeps until a listener is notified or `timeout` passes. The notifications stay
+    /// pending: the inputs' `drain` takes them.
+    pub fn wait(&self, timeout: core::time::Duration) -> Result<(), BusError> {
+        self.ws
+            .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, timeout)
+            .map(|_| ())
+            .map_err(|e| svc_err("wait on", "the waitset", e))
+    }
+}
+
 /// Publishing end of a topic.
 pub struct Pub<T: Payload> {
     publisher: Publisher<ipc::Service, T, ()>,

@@ -299,9 +299,20 @@ impl Service {
 
     /// Runs the wait/deadline loop ([`run_loop`]) on the host clock with the default sleeps.
     pub fn run<S: Stage>(&self, stage: &mut S) -> Result<LoopStats, LoopError<S::Error>> {
+        self.run_with(LoopConfig::default(), stage)
+    }
+
+    /// [`Service::run`] with the stage's own sleeps (`cfg.mode` is the service's): a stage
+    /// whose deadlines need sub-millisecond precision sleeps the last stretch itself, with
+    /// `min_sleep_ns` 0.
+    pub fn run_with<S: Stage>(
+        &self,
+        cfg: LoopConfig,
+        stage: &mut S,
+    ) -> Result<LoopStats, LoopError<S::Error>> {
         let cfg = LoopConfig {
             mode: self.mode,
-            ..LoopConfig::default()
+            ..cfg
         };
         run_loop(&cfg, &Monotonic, &self.shutdown, stage)
     }

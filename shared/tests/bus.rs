@@ -57,3 +57,28 @@ fn bad_prefix_is_refused() {
         .to_string();
     assert!(e.contains("bad prefix"), "{e}");
 }
+
+#[test]
+fn any_of_wakes_on_either_input_and_times_out_without_one() {
+    use exo_shared::bus::{AnyOf, waitset};
+    use exo_shared::payload::Control;
+    let p = exo_testkit::BusPrefix::new();
+    {
+        let bus = Bus::open_with_prefix("any-of-test", p.as_str()).unwrap();
+        let frames = bus.subscriber(&topics::FRAMES).unwrap();
+        let control = bus.subscriber(&topics::CONTROL).unwrap();
+        let to_control = bus.publisher(&topics::CONTROL).unwrap();
+        let ws = waitset().unwrap();
+        let inputs = AnyOf::attach(&ws, &[frames.listener(), control.listener()]).unwrap();
+        // nothing sent: the whole timeout passes
+        let t = std::time::Instant::now();
+        inputs.wait(Duration::from_millis(30)).unwrap();
+        assert!(t.elapsed() >= Duration::from_millis(25), "{:?}", t.elapsed());
+        // the second input's notification wakes it long before the timeout, and stays for drain
+        to_control.send(Control::zeroed()).unwrap();
+        let t = std::time::Instant::now();
+        inputs.wait(Duration::from_secs(5)).unwrap();
+        assert!(t.elapsed() < Duration::from_secs(4), "{:?}", t.elapsed());
+        assert_eq!(control.drain(|_| {}).unwrap().samples, 1);
+    }
+}

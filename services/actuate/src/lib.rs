@@ -50,6 +50,7 @@ pub mod controller;
 pub mod emulator;
 pub mod failsafe;
 pub mod link;
+pub mod live;
 pub mod protocol;
 pub mod scheduler;
 

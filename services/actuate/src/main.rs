@@ -5,13 +5,15 @@
 //!   `exo/commands` and every host and board event on `exo/actuator-events`;
 //! * talks to the board over serial (`--board /dev/ttyUSB0`) or to the built-in emulator on a
 //!   pseudo-terminal (`--board emulated`, the default), through the same serial driver;
-//! * the control loop blocks in a WaitSet on the prediction listener with a timeout equal to the
+//! * the control loop is the shared service runner driving [`exo_actuate::live::Live`]: it
+//!   blocks in a WaitSet on the prediction and control listeners with a timeout equal to the
 //!   time until the next planned send, watchdog check or clock round trip, and sleeps the last
 //!   millisecond precisely (epoll rounds up to whole milliseconds);
 //! * a reader thread decodes the board's frames and publishes ACKED / NACK / STARTED / DONE
 //!   through its own bus node (iceoryx2 ports are `!Send`);
-//! * every rule lives in the library's [`Controller`](exo_actuate::Controller); this file opens
-//!   the ports and drives it;
+//! * every rule lives in the library's [`Controller`](exo_actuate::Controller), the live glue
+//!   around it in [`exo_actuate::live`]; this file opens the board and the ports and hands them
+//!   to the runner;
 //! * SIGINT / SIGTERM (also the supervisor's death, by PR_SET_PDEATHSIG): STOP to the board,
 //!   retried until the board ACKs it, then exit 0. A panic or an early error writes STOP too
 //!   ([`exo_actuate::failsafe`]); `exo-actuate stop --board DEV` writes STOP straight to a board
@@ -25,34 +27,25 @@
 //!   frame" across swaps and crashes.
 
 use std::path::PathBuf;
+use std::process::ExitCode;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
-use anyhow::{Context, Result, anyhow, bail};
+use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
-use iceoryx2::prelude::CallbackProgression;
-use serialport::{ClearBuffer, SerialPort, TTYPort};
+use serialport::{ClearBuffer, SerialPort};
 
 use exo_actuate::config::ActuatorConfig;
-use exo_actuate::controller::{BoardInput, Controller, Outputs};
+use exo_actuate::controller::Controller;
 use exo_actuate::emulator::{Emulator, EmulatorConfig, EmulatorHandle, Faults};
 use exo_actuate::failsafe::{self, FailSafe};
-use exo_actuate::link::{self, BoardWriter, LinkShared, ReaderStats};
-use exo_actuate::scheduler::{DROP_REASON_NAMES, safe_reason};
-use exo_shared::bus::{Bus, BusError, Pub};
-use exo_shared::payload::{ActuatorEvent, AssistCommand};
-use exo_shared::{clock, logging, ready, shutdown::Shutdown, topics};
-
-/// Longest single wait of the control loop (shutdown and e-stop flags are checked this often).
-const MAX_WAIT: Duration = Duration::from_millis(20);
-/// epoll waits in whole milliseconds, rounded up: the last stretch before a deadline is slept
-/// with clock_nanosleep instead.
-const EPOLL_GRANULARITY_NS: u64 = 1_000_000;
-/// How long startup waits for the board to acknowledge CONFIG.
-const CONFIG_ACK_TIMEOUT: Duration = Duration::from_secs(1);
-/// How long shutdown retries the final STOP until the board acknowledges it.
-const STOP_ACK_TIMEOUT: Duration = Duration::from_millis(300);
+use exo_actuate::link::{self, BoardWriter, LinkShared};
+use exo_actuate::live::{BoardEvents, BusOutputs, Drive, Live};
+use exo_shared::bus::AnyOf;
+use exo_shared::payload::ActuatorEvent;
+use exo_shared::runner::{self, Service};
+use exo_shared::{clock, topics};
 
 /// Timed assist commands to the exoskeleton board, from predicted swing onsets.
 #[derive(Parser, Debug)]
@@ -98,17 +91,16 @@ enum Command {
     },
 }
 
-fn main() -> Result<()> {
-    logging::init();
+fn main() -> ExitCode {
     let args = Args::parse();
-    match args.command {
+    runner::main(|| match args.command {
         Some(Command::Stop {
             ref board,
             baud,
             timeout_ms,
         }) => stop_command(board, baud, Duration::from_millis(timeout_ms)),
         None => run(args),
-    }
+    })
 }
 
 fn stop_command(board: &str, baud: u32, timeout: Duration) -> Result<()> {
@@ -132,72 +124,6 @@ fn stop_command(board: &str, baud: u32, timeout: Duration) -> Result<()> {
             timeout.as_millis(),
             r.written
         ),
-    }
-}
-
-/// The board's side of the bus, owned by the reader thread. Fields drop in order: the
-/// publisher before its node.
-struct BoardEvents {
-    publisher: Pub<ActuatorEvent>,
-    _bus: Bus,
-    errors: u64,
-}
-
-impl BoardEvents {
-    fn open() -> Result<Self, BusError> {
-        let bus = Bus::open("actuate-board")?;
-        let publisher = bus.publisher(&topics::ACTUATOR_EVENTS)?;
-        Ok(Self {
-            publisher,
-            _bus: bus,
-            errors: 0,
-        })
-    }
-
-    fn publish(&mut self, ev: &ActuatorEvent) {
-        if let Err(e) = self.publisher.send(*ev) {
-            self.errors += 1;
-            if self.errors == 1 || self.errors.is_multiple_of(100) {
-                tracing::warn!(
-                    errors = self.errors,
-                    error = &e as &dyn std::error::Error,
-                    "publishing a board event failed"
-                );
-            }
-        }
-    }
-}
-
-/// The controller's publications on the bus.
-struct BusOutputs {
-    commands: Pub<AssistCommand>,
-    events: Pub<ActuatorEvent>,
-    errors: u64,
-}
-
-impl BusOutputs {
-    fn failed(&mut self, e: &BusError) {
-        self.errors += 1;
-        if self.errors == 1 || self.errors.is_multiple_of(100) {
-            tracing::warn!(
-                errors = self.errors,
-                error = e as &dyn std::error::Error,
-                "publishing failed"
-            );
-        }
-    }
-}
-
-impl Outputs for BusOutputs {
-    fn command(&mut self, cmd: &AssistCommand) {
-        if let Err(e) = self.commands.send(*cmd) {
-            self.failed(&e);
-        }
-    }
-    fn event(&mut self, ev: &ActuatorEvent) {
-        if let Err(e) = self.events.send(*ev) {
-            self.failed(&e);
-        }
     }
 }
 
@@ -230,162 +156,9 @@ fn open_board(args: &Args, cfg: &ActuatorConfig) -> Result<(Option<EmulatorHandl
     Ok((Some(handle), path))
 }
 
-/// What the control loop drives: the controller with its board link, the link's shared state
-/// (what the reader thread records) and the controller's bus outputs.
-struct Drive {
-    ctl: Controller<BoardWriter<TTYPort>>,
-    shared: Arc<LinkShared>,
-    out: BusOutputs,
-    /// The reader's STATUS count last handed to the controller.
-    last_status: u64,
-}
-
-impl Drive {
-    /// Hands what the reader thread recorded to the controller: the ACKs it waits for and each
-    /// new STATUS.
-    fn feed_board(&mut self) {
-        let now = clock::now_ns();
-        for seq in self.ctl.awaited_acks().into_iter().flatten() {
-            if let Some(status) = self.shared.ack_status(seq) {
-                let rx_no = self.shared.ack_rx_no(seq);
-                self.ctl
-                    .on_board(now, BoardInput::Ack { seq, status, rx_no }, &mut self.out);
-            }
-        }
-        let n = self.shared.status_count();
-        if n != self.last_status
-            && let Some(st) = self.shared.board_status()
-        {
-            self.last_status = n;
-            self.ctl
-                .on_board(now, BoardInput::Status(st), &mut self.out);
-        }
-    }
-
-    /// Zero torque first, then the limits: the board must confirm CONFIG (within
-    /// [`CONFIG_ACK_TIMEOUT`]); then a few quick clock round trips so that board times map onto
-    /// the host clock from the start. Returns when CONFIG was acknowledged.
-    fn handshake(&mut self, path: &str) -> Result<u64> {
-        self.ctl.start(clock::now_ns(), &mut self.out);
-        let deadline = clock::now_ns() + CONFIG_ACK_TIMEOUT.as_nanos() as u64;
-        while !self.ctl.board_configured() {
-            self.feed_board();
-            self.ctl.poll(clock::now_ns(), &mut self.out)?;
-            if self.ctl.board_configured() {
-                break;
-            }
-            if clock::now_ns() >= deadline {
-                bail!(
-                    "the board at {path} did not acknowledge CONFIG within {} ms (wrong device \
-                     or baud rate?)",
-                    CONFIG_ACK_TIMEOUT.as_millis()
-                );
-            }
-            std::thread::sleep(Duration::from_millis(1));
-        }
-        let t_configured = clock::now_ns();
-        for _ in 0..3 {
-            self.ctl
-                .time_round_trip()
-                .context("sending TIME to the board")?;
-            std::thread::sleep(Duration::from_millis(2));
-        }
-        Ok(t_configured)
-    }
-
-    /// Motors to zero, whatever ended the loop: STOP retried until the board acknowledges it
-    /// (then the fail-safe is disarmed) or [`STOP_ACK_TIMEOUT`] passes.
-    fn final_stop(&mut self, failsafe: &mut FailSafe) {
-        self.ctl.shutdown(clock::now_ns(), &mut self.out);
-        let deadline = clock::now_ns() + STOP_ACK_TIMEOUT.as_nanos() as u64;
-        loop {
-            self.feed_board();
-            if !self.ctl.stop_pending() {
-                tracing::info!("the board acknowledged the final STOP");
-                failsafe.disarm();
-                return;
-            }
-            if clock::now_ns() >= deadline {
-                tracing::warn!(
-                    "no acknowledgement of the final STOP within {} ms",
-                    STOP_ACK_TIMEOUT.as_millis()
-                );
-                return;
-            }
-            let _ = self.ctl.poll(clock::now_ns(), &mut self.out);
-            std::thread::sleep(Duration::from_millis(1));
-        }
-    }
-
-    /// The actuator's and the board link's summaries (one log line each).
-    fn log_summary(&self, board: &ReaderStats, predictors_died: u64) {
-        let (ctl, shared, out) = (&self.ctl, &self.shared, &self.out);
-        let c = ctl.counters();
-        let k = ctl.controller_counters();
-        let dropped: Vec<String> = c
-            .dropped
-            .iter()
-            .enumerate()
-            .filter(|(_, n)| **n > 0)
-            .map(|(i, n)| format!("{}={n}", DROP_REASON_NAMES[i]))
-            .collect();
-        let safe: Vec<String> = c
-            .safe_entries
-            .iter()
-            .enumerate()
-            .filter(|(_, n)| **n > 0)
-            .map(|(i, n)| format!("{}={n}", safe_reason::NAMES[i]))
-            .collect();
-        let w = ctl.link().stats();
-        tracing::info!(
-            predictions = c.predictions,
-            duplicates = c.duplicates,
-            late_arrivals = c.late_arrivals,
-            out_of_order = c.out_of_order,
-            shadow_ignored = c.shadow_ignored,
-            standby = c.standby,
-            standby_taken = c.standby_taken,
-            failovers = c.failovers,
-            stale = c.stale,
-            future = c.future,
-            swing_onsets = c.swing_onsets,
-            assists_sent = c.sent,
-            late = c.late,
-            dropped = c.dropped_total(),
-            dropped_by_reason = %dropped.join(","),
-            safe_state_entries = %safe.join(","),
-            resumes = c.resumes,
-            stops = c.stops,
-            predictors_died,
-            "actuator summary"
-        );
-        tracing::info!(
-            frames_written = w.frames,
-            write_errors = k.write_errors,
-            publish_errors = out.errors,
-            stops_written = k.stops_written,
-            stop_retries = k.stop_retries,
-            stops_acked = k.stops_acked,
-            configs = k.configs_written,
-            board_resets = k.board_resets,
-            board_faults = k.board_faults,
-            acks = board.acks,
-            nacks = board.nacks,
-            started = board.started,
-            done = board.done,
-            status_frames = board.status,
-            dropped_bytes = board.decoder.dropped_bytes,
-            bad_frames = board.decoder.bad_frames(),
-            clock_offset_ns = shared.clock_offset().map_or(0, |o| o.0),
-            clock_rtt_us = shared.clock_offset().map_or(0, |o| o.1 / 1_000),
-            measured_t_dr_ms = shared.measured_t_dr_ns().map_or(0.0, |t| t as f64 / 1e6),
-            "board link summary"
-        );
-    }
-}
-
 fn run(args: Args) -> Result<()> {
     let start_ns = clock::now_ns();
+    let svc = Service::start("actuate")?;
     let mut cfg = match &args.config {
         Some(path) => ActuatorConfig::load(path)?,
         None => ActuatorConfig::default(),
@@ -396,8 +169,6 @@ fn run(args: Args) -> Result<()> {
     cfg.validate()
         .context("invalid configuration after the command-line overrides")?;
     tracing::debug!(?cfg, "configuration");
-
-    let shutdown = Shutdown::install().context("installing the SIGINT/SIGTERM handlers")?;
     let estop_requested = Arc::new(AtomicBool::new(false));
     let estop_clear = Arc::new(AtomicBool::new(false));
     signal_hook::flag::register(signal_hook::consts::SIGUSR1, estop_requested.clone())
@@ -425,38 +196,36 @@ fn run(args: Args) -> Result<()> {
         .with_context(|| format!("cloning the serial port {path} for the reader thread"))?;
     let shared = Arc::new(LinkShared::new());
 
-    let bus = Bus::open("actuate").context("joining the bus")?;
+    let bus = svc.join().context("joining the bus")?;
     let predictions = bus.subscriber(&topics::PREDICTIONS)?;
     // The supervisor's control state (e-stop from exo-ctl or the console); the one kept in the
     // service's history may predate this process (see Controller::on_control).
     let control = bus.subscriber_with_history(&topics::CONTROL, 1)?;
-    let out = BusOutputs {
-        commands: bus.publisher(&topics::COMMANDS)?,
-        events: bus.publisher(&topics::ACTUATOR_EVENTS)?,
-        errors: 0,
-    };
+    let out = BusOutputs::open(&bus)?;
     let reader = link::spawn_reader(Box::new(reader_port), shared.clone(), || {
         BoardEvents::open().map(|mut sink| move |ev: &ActuatorEvent| sink.publish(ev))
     })
     .context("starting the board reader")?;
 
     let t_bus = clock::now_ns();
-    let mut drive = Drive {
-        ctl: Controller::new(&cfg, BoardWriter::new(port, shared.clone()), start_ns)?,
-        shared: shared.clone(),
-        out,
-        last_status: 0,
-    };
+    let ctl = Controller::new(&cfg, BoardWriter::new(port, shared.clone()), start_ns)?;
+    let mut drive = Drive::new(ctl, shared.clone(), out);
     let t_configured = drive.handshake(&path)?;
 
     let ws = exo_shared::bus::waitset()?;
-    let guard = ws
-        .attach_notification(predictions.listener())
-        .map_err(|e| anyhow!("attaching the prediction listener to the WaitSet: {e:?}"))?;
-    let control_guard = ws
-        .attach_notification(control.listener())
-        .map_err(|e| anyhow!("attaching the control listener to the WaitSet: {e:?}"))?;
-    ready::notify_ready();
+    let mut live = Live {
+        inputs: AnyOf::attach(&ws, &[predictions.listener(), control.listener()])?,
+        drive: &mut drive,
+        predictions: &predictions,
+        control: &control,
+        reader: &reader,
+        estop_requested,
+        estop_clear,
+        adapt_t_dr: cfg.adapt_t_dr,
+        path: &path,
+        predictors_died: 0,
+    };
+    svc.ready();
     let ms = |a: u64, b: u64| b.saturating_sub(a) as f64 / 1e6;
     let t_ready = clock::now_ns();
     tracing::info!(
@@ -473,78 +242,9 @@ fn run(args: Args) -> Result<()> {
         intensity = %cfg.intensity,
         "exo-actuate ready"
     );
-
-    let mut predictors_died = 0u64;
-    let result: Result<()> = loop {
-        if shutdown.requested() {
-            break Ok(());
-        }
-        if estop_requested.swap(false, Ordering::Relaxed) {
-            drive.ctl.local_estop(clock::now_ns(), &mut drive.out);
-        }
-        if estop_clear.swap(false, Ordering::Relaxed) {
-            drive.ctl.local_clear();
-        }
-        if cfg.adapt_t_dr
-            && let Some(t) = shared.measured_t_dr_ns()
-        {
-            drive.ctl.set_measured_t_dr_ns(t);
-        }
-
-        let now = clock::now_ns();
-        let deadline = drive
-            .ctl
-            .next_deadline()
-            .min(now + MAX_WAIT.as_nanos() as u64);
-        if deadline > now {
-            let remaining = deadline - now;
-            if remaining > EPOLL_GRANULARITY_NS {
-                let timeout = Duration::from_nanos(remaining - EPOLL_GRANULARITY_NS);
-                if let Err(e) = ws.wait_and_process_once_with_timeout(
-                    |id| {
-                        if id.has_event_from(&guard) {
-                            tracing::trace!("predictions waiting");
-                        }
-                        if id.has_event_from(&control_guard) {
-                            tracing::trace!("control state waiting");
-                        }
-                        CallbackProgression::Continue
-                    },
-                    timeout,
-                ) {
-                    break Err(anyhow!("waiting for predictions failed: {e:?}"));
-                }
-            } else {
-                clock::sleep_until_ns(deadline);
-            }
-        }
-
-        // The board first (a reset or fault blocks what follows), then control (an e-stop wins
-        // over anything that arrived with it), then predictions.
-        drive.feed_board();
-        if let Err(e) = control.drain(|c| drive.ctl.on_control(clock::now_ns(), c, &mut drive.out))
-        {
-            break Err(anyhow::Error::new(e).context("receiving the control state"));
-        }
-        match predictions.drain(|p| {
-            let t_in = clock::now_ns();
-            tracing::trace!(frame = p.frame_index, events = p.events, "prediction");
-            drive.ctl.on_prediction(t_in, p, &mut drive.out);
-        }) {
-            Ok(d) if d.publishers_died > 0 => {
-                predictors_died += d.publishers_died;
-                tracing::warn!("a predictor process died");
-            }
-            Ok(_) => {}
-            Err(e) => break Err(anyhow::Error::new(e).context("receiving predictions")),
-        }
-        if let Err(e) = drive.ctl.poll(clock::now_ns(), &mut drive.out) {
-            break Err(anyhow::Error::new(e).context(format!("the board at {path}")));
-        }
-        if !reader.is_running() {
-            break Err(anyhow!("the board reader thread ended unexpectedly"));
-        }
-    };
+    let result = svc.run_with(Live::loop_config(), &mut live);
+    let predictors_died = live.predictors_died;
+    drop(live);
 
     // Motors to zero before anything else, whatever ended the loop.
     drive.final_stop(&mut failsafe);
@@ -555,5 +255,6 @@ fn run(args: Args) -> Result<()> {
     drop(emulator);
 
     drive.log_summary(&board, predictors_died);
-    result
+    result?;
+    Ok(())
 }
