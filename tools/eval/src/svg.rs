@@ -18,7 +18,8 @@ use exo_svg::plotters::coord::types::RangedCoordf64;
 use exo_svg::plotters::prelude::*;
 use exo_svg::plotters::style::text_anchor::{HPos, Pos, VPos};
 use exo_svg::{
-    Area, FRAME, FigureError, GRID, Key, MUTED, bold, fmt_num, font, legend_row, render, thin,
+    Area, FRAME, FigureError, GRID, Key, MUTED, PanelLayout, bold, fmt_num, font, legend_row,
+    render, thin, time_panel,
 };
 
 use crate::timing::{TrialTiming, presses, quantile};
@@ -159,23 +160,14 @@ impl<'a> TraceView<'a> {
             hi = hi.max(*v);
         }
         let span = (self.to_s - self.from_s).max(1e-9);
-        let mut chart = ChartBuilder::on(area)
-            .margin_bottom(gap)
-            .margin_right(TRACE_RIGHT)
-            .y_label_area_size(TRACE_LEFT)
-            .x_label_area_size(x_axis)
-            .build_cartesian_2d(self.from_s..self.from_s + span, padded(lo, hi))?;
-        chart
-            .configure_mesh()
-            .x_labels(10)
-            .y_labels(4)
-            .x_desc(if x_axis > 0 { "time (s)" } else { "" })
-            .light_line_style(TRANSPARENT)
-            .bold_line_style(GRID)
-            .x_label_formatter(&|v| fmt_num(*v))
-            .y_label_formatter(&|v| fmt_num(*v))
-            .label_style(font(11))
-            .draw()?;
+        let layout = PanelLayout {
+            left: TRACE_LEFT,
+            right: TRACE_RIGHT,
+            gap,
+            time_axis: x_axis,
+        };
+        let t = self.from_s..self.from_s + span;
+        let mut chart = time_panel(area, layout, t, padded(lo, hi), 4)?;
         let y = chart.y_range();
         let vline = |t: f64| vec![(t, y.start), (t, y.end)];
         // predicted first: a measured (dashed, black) line on the same frame stays visible

@@ -6,7 +6,9 @@ use anyhow::{Result, bail};
 use exo_shared::dataset::{IMU_SUFFIXES, Trial};
 use exo_shared::{FEET, MAX_CELLS, cell, side};
 use exo_svg::plotters::prelude::*;
-use exo_svg::{Area, FigureError, GRID, Key, MUTED, bold, fmt_num, font, legend_row, render, thin};
+use exo_svg::{
+    Area, FigureError, Key, MUTED, PanelLayout, bold, font, legend_row, render, thin, time_panel,
+};
 
 const WIDTH: u32 = 1200;
 const LEFT: u32 = 78;
@@ -138,23 +140,14 @@ fn draw_panel(
     } else if hi <= lo {
         hi = lo + 1.0;
     }
-    let mut chart = ChartBuilder::on(area)
-        .margin_bottom(GAP)
-        .margin_right(RIGHT)
-        .y_label_area_size(LEFT)
-        .x_label_area_size(if last { BOTTOM } else { 0 })
-        .build_cartesian_2d(t0..t1, lo..hi)?;
-    chart
-        .configure_mesh()
-        .x_labels(10)
-        .y_labels(if p.height > 80 { 5 } else { 3 })
-        .x_desc(if last { "time (s)" } else { "" })
-        .light_line_style(TRANSPARENT)
-        .bold_line_style(GRID)
-        .x_label_formatter(&|v| fmt_num(*v))
-        .y_label_formatter(&|v| fmt_num(*v))
-        .label_style(font(11))
-        .draw()?;
+    let layout = PanelLayout {
+        left: LEFT,
+        right: RIGHT,
+        gap: GAP,
+        time_axis: if last { BOTTOM } else { 0 },
+    };
+    let y_labels = if p.height > 80 { 5 } else { 3 };
+    let mut chart = time_panel(area, layout, t0..t1, lo..hi, y_labels)?;
     let px = chart.plotting_area().dim_in_pixel();
     for (_, color, vals) in &p.series {
         let pts = thin(ts, vals, (&(t0..t1), &(lo..hi)), px);

@@ -4,8 +4,11 @@
 //! ([`legend_row`]) and [`thin`], which keeps a long trace small without losing its peaks; tick labels
 //! ([`fmt_num`]).
 
+use std::ops::Range;
+
 pub use plotters;
 use plotters::coord::Shift;
+use plotters::coord::types::RangedCoordf64;
 use plotters::element::DashedPathElement;
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
@@ -89,6 +92,49 @@ pub fn render(
         root.present()?;
     }
     Ok(out)
+}
+
+/// A chart over time (s) and a value, as the stacked panels of the trial plots are.
+pub type TimeChart<'a, 'b> =
+    ChartContext<'a, SVGBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+/// Where a [`time_panel`] sits in its area, px: the value labels at the left, the space kept at
+/// the right (labels), below it (the gap to the next panel) and for the time axis (0: none).
+#[derive(Debug, Clone, Copy)]
+pub struct PanelLayout {
+    pub left: u32,
+    pub right: u32,
+    pub gap: u32,
+    pub time_axis: u32,
+}
+
+/// One panel of a stack over time: `t` × `y` in `area`, light grid, about `y_labels` value
+/// labels, the time axis ("time (s)") only when the layout has room for it.
+pub fn time_panel<'a, 'b>(
+    area: &'a Area<'b>,
+    layout: PanelLayout,
+    t: Range<f64>,
+    y: Range<f64>,
+    y_labels: usize,
+) -> Result<TimeChart<'a, 'b>, FigureError> {
+    let mut chart = ChartBuilder::on(area)
+        .margin_bottom(layout.gap)
+        .margin_right(layout.right)
+        .y_label_area_size(layout.left)
+        .x_label_area_size(layout.time_axis)
+        .build_cartesian_2d(t, y)?;
+    chart
+        .configure_mesh()
+        .x_labels(10)
+        .y_labels(y_labels)
+        .x_desc(if layout.time_axis > 0 { "time (s)" } else { "" })
+        .light_line_style(TRANSPARENT)
+        .bold_line_style(GRID)
+        .x_label_formatter(&|v| fmt_num(*v))
+        .y_label_formatter(&|v| fmt_num(*v))
+        .label_style(font(11))
+        .draw()?;
+    Ok(chart)
 }
 
 /// How a legend entry is drawn.
