@@ -7,14 +7,10 @@ use exo_shared::bus::{Bus, config_for};
 use exo_shared::payload::Frame;
 use exo_shared::topics;
 
-fn prefix(tag: &str) -> String {
-    format!("b{:06x}{tag}_", std::process::id() & 0xff_ffff)
-}
-
 #[test]
 fn publish_wake_and_drain_in_order() {
-    let p = prefix("a");
-    let bus = Bus::open_with_prefix("bus-test", &p).unwrap();
+    let p = exo_testkit::BusPrefix::new();
+    let bus = Bus::open_with_prefix("bus-test", p.as_str()).unwrap();
     let sub = bus.subscriber(&topics::FRAMES).unwrap();
     let obs = bus.observer(&topics::FRAMES, 4).unwrap();
     let publ = bus.publisher(&topics::FRAMES).unwrap();
@@ -38,12 +34,6 @@ fn publish_wake_and_drain_in_order() {
     obs.drain(|f| seen.push(f.index)).unwrap();
     assert_eq!(seen, vec![6, 7, 8, 9]);
     drop((sub, obs, publ, bus));
-    for e in std::fs::read_dir("/dev/shm").unwrap().flatten() {
-        let n = e.file_name().to_string_lossy().to_string();
-        if n.starts_with(&p) {
-            let _ = std::fs::remove_file(e.path());
-        }
-    }
 }
 
 #[test]
@@ -73,7 +63,11 @@ fn any_of_wakes_on_either_input_and_times_out_without_one() {
         // nothing sent: the whole timeout passes
         let t = std::time::Instant::now();
         inputs.wait(Duration::from_millis(30)).unwrap();
-        assert!(t.elapsed() >= Duration::from_millis(25), "{:?}", t.elapsed());
+        assert!(
+            t.elapsed() >= Duration::from_millis(25),
+            "{:?}",
+            t.elapsed()
+        );
         // the second input's notification wakes it long before the timeout, and stays for drain
         to_control.send(Control::zeroed()).unwrap();
         let t = std::time::Instant::now();

@@ -16,14 +16,10 @@ const SIZE: usize = core::mem::size_of::<ImuSample>();
 /// A record and its checksum.
 const STRIDE: usize = SIZE + CRC_LEN;
 
+/// A fresh file path per case (a directory named by the kit's unique prefix; `cleanup` removes
+/// it: a proptest case cannot hold the kit's guard across the shrinking).
 fn temp_file() -> PathBuf {
-    use std::sync::atomic::{AtomicU32, Ordering};
-    static N: AtomicU32 = AtomicU32::new(0);
-    let d = std::env::temp_dir().join(format!(
-        "exo-prop-rec-{}-{}",
-        std::process::id(),
-        N.fetch_add(1, Ordering::SeqCst)
-    ));
+    let d = std::env::temp_dir().join(format!("exo-prop-rec-{}", exo_testkit::unique_prefix()));
     std::fs::create_dir_all(&d).unwrap();
     d.join("imu.bin")
 }

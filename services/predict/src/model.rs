@@ -1428,10 +1428,11 @@ mod tests {
     use super::testing::*;
     use super::*;
 
-    fn tmp(name: &str) -> std::path::PathBuf {
-        let d = std::env::temp_dir().join(format!("exo-model-{}", std::process::id()));
-        std::fs::create_dir_all(&d).unwrap();
-        d.join(name)
+    /// A path `name` in a scratch directory of the test kit (kept while the guard lives).
+    fn tmp(name: &str) -> (exo_testkit::TempDir, std::path::PathBuf) {
+        let d = exo_testkit::temp_dir("model");
+        let p = d.join(name);
+        (d, p)
     }
 
     /// Rewrites a model file with `edit` applied to its tensors and metadata JSON.
@@ -1457,7 +1458,7 @@ mod tests {
     }
 
     fn load_err(bytes: &[u8], name: &str) -> String {
-        let p = tmp(name);
+        let (_dir, p) = tmp(name);
         std::fs::write(&p, bytes).unwrap();
         let e = ModelFile::load(&p).unwrap_err().to_string();
         assert!(
@@ -1470,7 +1471,7 @@ mod tests {
     #[test]
     fn save_load_roundtrip_and_id() {
         let m = random_model(20, 20, 2, 32, &[16], 7);
-        let p = tmp("roundtrip.safetensors");
+        let (_dir, p) = tmp("roundtrip.safetensors");
         let id = m.save(&p).unwrap();
         assert_eq!(id, m.model_id());
         let back = ModelFile::load(&p).unwrap();
@@ -1504,7 +1505,7 @@ mod tests {
 
     #[test]
     fn missing_file_and_corrupt_file() {
-        let p = tmp("does-not-exist.safetensors");
+        let (_dir, p) = tmp("does-not-exist.safetensors");
         let e = ModelFile::load(&p).unwrap_err().to_string();
         assert!(
             e.contains("does-not-exist.safetensors") && e.contains("cannot read"),
@@ -1726,7 +1727,7 @@ mod tests {
             );
         }
         // the file keeps the trained weights and the calibration; it loads back the same
-        let p = tmp("calibrated.safetensors");
+        let (_dir, p) = tmp("calibrated.safetensors");
         cal.save(&p).unwrap();
         let back = ModelFile::load(&p).unwrap();
         assert_eq!(back.model_id(), cal.model_id());

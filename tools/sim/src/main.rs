@@ -303,8 +303,7 @@ mod tests {
 
     #[test]
     fn writes_a_dataset_the_reader_accepts_and_plots_it() {
-        let dir = std::env::temp_dir().join(format!("exo-sim-test-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
+        let dir = exo_testkit::temp_dir("sim");
         generate(&args(dir.join("a"))).unwrap();
         let ds = read_dataset(&dir.join("a")).unwrap();
         assert_eq!(ds.subjects.len(), 2);
@@ -350,13 +349,11 @@ mod tests {
             assert!(texts.contains(&t), "{t}: {texts:?}");
         }
         assert!(svg::plot_trial(&ds.subjects[0].trials[0], "x", Some(9.0), Some(12.0)).is_err());
-        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]
     fn switch_adds_only_the_column() {
-        let dir = std::env::temp_dir().join(format!("exo-sim-switch-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
+        let dir = exo_testkit::temp_dir("sim-switch");
         generate(&args(dir.join("plain"))).unwrap();
         let mut a = args(dir.join("switch"));
         a.switch = true;
@@ -379,7 +376,6 @@ mod tests {
             }
         }
         assert!(total >= 12, "{total} presses");
-        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]

@@ -57,9 +57,8 @@ mod tests {
 
     #[test]
     fn a_child_that_exits_ends_the_supervisors_wait() {
-        let dir = std::env::temp_dir().join(format!("exo-childwatch-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        let server = Server::bind(&dir.join("c.sock")).unwrap();
+        let dir = exo_testkit::temp_dir("childwatch");
+        let server = Server::bind(&dir.join("run").join("c.sock")).unwrap();
         let _watch = ChildWatch::start(server.waker()).unwrap();
         let mut child = std::process::Command::new("sleep")
             .arg("0.1")

@@ -799,10 +799,12 @@ fn serve(stream: UnixStream, tx: mpsc::SyncSender<Msg>, token: &str) {
 mod tests {
     use super::*;
 
-    fn temp_socket(name: &str) -> PathBuf {
-        std::env::temp_dir()
-            .join(format!("exo-control-test-{}", std::process::id()))
-            .join(format!("{name}.sock"))
+    /// A socket path in a directory the server creates (0700) inside a scratch directory of
+    /// the test kit (kept while the guard lives).
+    fn temp_socket(name: &str) -> (exo_testkit::TempDir, PathBuf) {
+        let d = exo_testkit::temp_dir(&format!("control-{name}"));
+        let path = d.join("run").join(format!("{name}.sock"));
+        (d, path)
     }
 
     #[test]
@@ -831,7 +833,7 @@ mod tests {
 
     #[test]
     fn a_request_reaches_the_supervisor_thread_and_the_answer_comes_back() {
-        let path = temp_socket("roundtrip");
+        let (_dir, path) = temp_socket("roundtrip");
         let server = Server::bind(&path).unwrap();
         let mode = std::fs::metadata(&path).unwrap().permissions().mode() & 0o777;
         assert_eq!(mode, 0o600, "socket mode {mode:o}");
@@ -855,7 +857,7 @@ mod tests {
 
     #[test]
     fn a_waker_ends_the_wait_at_once_and_a_request_still_comes_through() {
-        let path = temp_socket("waker");
+        let (_dir, path) = temp_socket("waker");
         let server = Server::bind(&path).unwrap();
         let waker = server.waker();
         let t = std::thread::spawn(move || {
@@ -882,7 +884,7 @@ mod tests {
 
     #[test]
     fn a_garbage_line_gets_an_error_that_shows_the_expected_form() {
-        let path = temp_socket("garbage");
+        let (_dir, path) = temp_socket("garbage");
         let _server = Server::bind(&path).unwrap();
         let mut s = UnixStream::connect(&path).unwrap();
         s.write_all(b"hello\n").unwrap();
@@ -905,7 +907,7 @@ mod tests {
 
     #[test]
     fn a_request_without_the_right_token_is_refused_and_never_reaches_the_supervisor() {
-        let path = temp_socket("token");
+        let (_dir, path) = temp_socket("token");
         let server = Server::bind(&path).unwrap();
         let tp = token_path(&path);
         assert_eq!(tp.file_name().unwrap(), "token.sock.token");
@@ -948,16 +950,14 @@ mod tests {
         // A new supervisor on the same socket has a new token.
         drop(server);
         assert!(!tp.exists(), "the token is removed with the server");
-        let path = temp_socket("token");
+        let (_dir, path) = temp_socket("token");
         let _server = Server::bind(&path).unwrap();
         assert_ne!(read_token(&path).unwrap(), token);
     }
 
     #[test]
     fn a_socket_directory_others_can_enter_or_a_symlink_is_refused() {
-        let base = std::env::temp_dir().join(format!("exo-control-dir-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&base);
-        std::fs::create_dir_all(&base).unwrap();
+        let base = exo_testkit::temp_dir("control-dir");
         let open = base.join("open");
         std::fs::create_dir(&open).unwrap();
         std::fs::set_permissions(&open, std::fs::Permissions::from_mode(0o755)).unwrap();
@@ -978,12 +978,11 @@ mod tests {
             .to_string();
         assert!(e.contains("symbolic link"), "{e}");
         Server::bind(&private.join("c.sock")).expect("a private directory is fine");
-        let _ = std::fs::remove_dir_all(&base);
     }
 
     #[test]
     fn a_request_whose_client_disconnected_is_dropped_not_executed_later() {
-        let path = temp_socket("gone");
+        let (_dir, path) = temp_socket("gone");
         let server = Server::bind(&path).unwrap();
         let token = read_token(&path).unwrap();
         let mut s = UnixStream::connect(&path).unwrap();
@@ -999,7 +998,7 @@ mod tests {
 
     #[test]
     fn a_request_not_taken_up_in_time_is_answered_busy_and_dropped() {
-        let path = temp_socket("late");
+        let (_dir, path) = temp_socket("late");
         let server = Server::bind(&path).unwrap();
         let client = Client::new(&path);
         let t0 = std::time::Instant::now();
@@ -1016,7 +1015,7 @@ mod tests {
 
     #[test]
     fn a_second_supervisor_on_the_same_socket_is_refused_and_a_stale_one_replaced() {
-        let path = temp_socket("twice");
+        let (_dir, path) = temp_socket("twice");
         let first = Server::bind(&path).unwrap();
         let e = Server::bind(&path).err().expect("refused").to_string();
         assert!(e.contains("another supervisor"), "{e}");

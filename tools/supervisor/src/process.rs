@@ -577,8 +577,7 @@ mod tests {
 
     #[test]
     fn tail_keeps_only_the_last_start() {
-        let dir = std::env::temp_dir().join(format!("exo-sup-tail-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = exo_testkit::temp_dir("sup-tail");
         let p = dir.join("x.log");
         std::fs::write(
             &p,
@@ -591,6 +590,5 @@ mod tests {
         assert!(t.starts_with("  | === start #2"), "{t}");
         assert!(!t.contains("old"));
         assert_eq!(log_tail(&dir.join("missing.log"), 5), "");
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

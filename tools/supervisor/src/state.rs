@@ -269,10 +269,8 @@ fn write_durably(path: &Path, bytes: &[u8]) -> Result<(), String> {
 mod tests {
     use super::*;
 
-    fn dir(tag: &str) -> PathBuf {
-        let d = std::env::temp_dir().join(format!("exo-state-test-{}-{tag}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&d);
-        d
+    fn dir(tag: &str) -> exo_testkit::TempDir {
+        exo_testkit::temp_dir(&format!("state-{tag}"))
     }
 
     #[test]
@@ -294,7 +292,6 @@ mod tests {
         f.record_clean_stop(false, None).unwrap();
         assert!(!f.path().exists());
         assert!(!restore(f.path()).estop);
-        let _ = std::fs::remove_dir_all(&d);
     }
 
     #[test]
@@ -318,7 +315,6 @@ mod tests {
             !d.join(".p_estop.json.tmp").exists(),
             "the temp file is renamed"
         );
-        let _ = std::fs::remove_dir_all(&d);
     }
 
     #[test]
@@ -334,6 +330,5 @@ mod tests {
             why.contains(&p.display().to_string()) && why.contains("not valid"),
             "{why}"
         );
-        let _ = std::fs::remove_dir_all(&d);
     }
 }

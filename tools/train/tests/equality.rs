@@ -172,8 +172,7 @@ fn pytorch_state_dict_file_loads_and_predicts() {
     ]
     .into();
     let file_bytes = safetensors::serialize(views, &Some(md)).unwrap();
-    let dir = std::env::temp_dir().join(format!("exo-train-eq-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = exo_testkit::temp_dir("train-eq");
     let path = dir.join("torch.safetensors");
     std::fs::write(&path, &file_bytes).unwrap();
 
