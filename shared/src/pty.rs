@@ -10,8 +10,8 @@
 
 use std::io::{self, Read};
 use std::sync::Arc;
-use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::Duration;
 
@@ -87,6 +87,21 @@ pub fn serve<D: Device>(device: &mut D, stop: &AtomicBool) {
         }
     }
     device.finish();
+}
+
+/// State a device's thread and its handle share: a mutex whose lock survives a panic of the
+/// other side (what is left is plain data; keep using it).
+#[derive(Debug, Default)]
+pub struct State<T>(Mutex<T>);
+
+impl<T> State<T> {
+    pub fn new(value: T) -> Self {
+        Self(Mutex::new(value))
+    }
+
+    pub fn lock(&self) -> MutexGuard<'_, T> {
+        self.0.lock().unwrap_or_else(|e| e.into_inner())
+    }
 }
 
 /// The thread running a [`Device`]; dropping it stops the device and waits for it.

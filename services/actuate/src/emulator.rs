@@ -23,7 +23,7 @@
 
 use std::collections::VecDeque;
 use std::io::Write;
-use std::sync::{Arc, Mutex, MutexGuard};
+use std::sync::Arc;
 use std::time::Duration;
 
 use serialport::{SerialPort, TTYPort};
@@ -157,16 +157,8 @@ struct Inner {
     snapshot: BoardSnapshot,
 }
 
-struct Shared {
-    inner: Mutex<Inner>,
-}
-
-impl Shared {
-    fn lock(&self) -> MutexGuard<'_, Inner> {
-        // A panic while holding the lock leaves plain data behind; keep using it.
-        self.inner.lock().unwrap_or_else(|e| e.into_inner())
-    }
-}
+/// What the emulator thread and its handle share.
+type Shared = pty::State<Inner>;
 
 /// Entry point: see [`Emulator::spawn`].
 pub struct Emulator;
@@ -178,12 +170,10 @@ impl Emulator {
         let offset_ns = config
             .board_clock_offset_ns
             .unwrap_or_else(|| clock::now_ns().saturating_sub(1_000_000_000));
-        let shared = Arc::new(Shared {
-            inner: Mutex::new(Inner {
-                faults: config.faults,
-                ..Inner::default()
-            }),
-        });
+        let shared = Arc::new(pty::State::new(Inner {
+            faults: config.faults,
+            ..Inner::default()
+        }));
         let board = Board::new(config, offset_ns, master, slave, shared.clone());
         let thread = pty::Thread::spawn("board-emulator", board)?;
         Ok((

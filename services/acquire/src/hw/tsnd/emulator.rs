@@ -25,7 +25,7 @@
 
 use std::collections::VecDeque;
 use std::io::Write;
-use std::sync::{Arc, Mutex, MutexGuard};
+use std::sync::Arc;
 use std::time::Duration;
 
 use rand::{Rng, SeedableRng};
@@ -146,15 +146,8 @@ struct Inner {
     faults: Faults,
 }
 
-struct Shared {
-    inner: Mutex<Inner>,
-}
-
-impl Shared {
-    fn lock(&self) -> MutexGuard<'_, Inner> {
-        self.inner.lock().unwrap_or_else(|e| e.into_inner())
-    }
-}
+/// What the emulator thread and its handle share.
+type Shared = pty::State<Inner>;
 
 /// Entry point: see [`TsndEmulator::spawn`].
 pub struct TsndEmulator;
@@ -212,12 +205,10 @@ impl TsndEmulator {
             )));
         }
         let (master, slave, path) = pty::pair()?;
-        let shared = Arc::new(Shared {
-            inner: Mutex::new(Inner {
-                faults: cfg.faults,
-                ..Inner::default()
-            }),
-        });
+        let shared = Arc::new(pty::State::new(Inner {
+            faults: cfg.faults,
+            ..Inner::default()
+        }));
         let sensor = Sensor::new(cfg, master, slave, shared.clone());
         let thread = pty::Thread::spawn("tsnd-emulator", sensor)?;
         Ok(EmulatorHandle {
