@@ -758,13 +758,8 @@ fn live_pipeline_frames_match_the_dataset() {
     let plan = paper_protocol(2, &s)[5].clone();
     let t0 = 4_000 * exo_shared::FRAME_PERIOD_NS; // trial t = 0 on the frame grid
     let stream = RawStream::new(&s, vec![plan.clone()], 2, t0, false);
-    let frames = exo_resample::resample_offline(
-        exo_resample::Config::default(),
-        stream.map(|x| match x {
-            RawSample::Imu(v) => exo_resample::Raw::Imu(v),
-            RawSample::Plantar(v) => exo_resample::Raw::Plantar(v),
-        }),
-    );
+    // RawSample is exo_shared::raw::Raw, what the resampler takes: no conversion
+    let frames = exo_resample::resample_offline(exo_resample::Config::default(), stream);
     let trial = trial_to_dataset(&s, &plan, 2);
     let truth = Walker::new(&s, &plan, 2);
     assert!(frames.len() > 2900, "{} frames", frames.len());
