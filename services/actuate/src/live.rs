@@ -157,6 +157,16 @@ impl Drive {
         }
     }
 
+    /// Does what is due now ([`Controller::poll`]); a board failure names the board at `path`.
+    pub fn poll(&mut self, path: &str) -> Result<(), LiveError> {
+        self.ctl
+            .poll(clock::now_ns(), &mut self.out)
+            .map_err(|source| LiveError::Board {
+                path: path.to_string(),
+                source,
+            })
+    }
+
     /// Hands what the reader thread recorded to the controller: the ACKs it waits for and each
     /// new STATUS.
     pub fn feed_board(&mut self) {
@@ -186,12 +196,7 @@ impl Drive {
         let deadline = clock::now_ns() + CONFIG_ACK_TIMEOUT.as_nanos() as u64;
         while !self.ctl.board_configured() {
             self.feed_board();
-            self.ctl
-                .poll(clock::now_ns(), &mut self.out)
-                .map_err(|source| LiveError::Board {
-                    path: path.to_string(),
-                    source,
-                })?;
+            self.poll(path)?;
             if self.ctl.board_configured() {
                 break;
             }
@@ -379,13 +384,7 @@ impl Stage for Live<'_> {
             self.predictors_died += d.publishers_died;
             tracing::warn!("a predictor process died");
         }
-        drive
-            .ctl
-            .poll(clock::now_ns(), &mut drive.out)
-            .map_err(|source| LiveError::Board {
-                path: self.path.to_string(),
-                source,
-            })?;
+        drive.poll(self.path)?;
         if !self.reader.is_running() {
             return Err(LiveError::ReaderEnded);
         }
