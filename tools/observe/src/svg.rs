@@ -87,6 +87,8 @@ fn panel(area: &Area<'_>, title: &str, values_ns: &Histogram<u64>) -> Result<(),
         (0.99, RGBColor(0xdd, 0x22, 0x22), 1),
     ] {
         let x = q(p);
+        // a label near the right edge goes left of its line (it would be cut off)
+        let right_half = (x - lo) / (hi - lo) > 0.6;
         chart.draw_series(DashedLineSeries::new(
             [(x, 0), (x, cmax)],
             3,
@@ -101,8 +103,11 @@ fn panel(area: &Area<'_>, title: &str, values_ns: &Histogram<u64>) -> Result<(),
                         (p * 100.0) as u32,
                         ms(values_ns.value_at_quantile(p))
                     ),
-                    (3, 2 + 12 * row),
-                    font(10).color(&color),
+                    (if right_half { -3 } else { 3 }, 2 + 12 * row),
+                    font(10).color(&color).pos(Pos::new(
+                        if right_half { HPos::Right } else { HPos::Left },
+                        VPos::Top,
+                    )),
                 ),
         ))?;
     }
