@@ -1,5 +1,8 @@
 //! Waking the supervisor when a child exits (SIGCHLD), so that a crashed service is reaped and
-//! restarted at once rather than at the next poll (up to `--poll-ms` later, 50 ms by default).
+//! restarted at once rather than at the next poll (up to `--poll-ms` later, 50 ms by default),
+//! and when a (re)started child writes its readiness line ([`watch_ready`]), so that its
+//! `ready` is seen, and the control state a restarted actuator waits for is published, in the
+//! same ms rather than at the next poll.
 //!
 //! A thread takes SIGCHLD through signal-hook's iterator (the handler only writes to a pipe; the
 //! thread does the rest) and ends the supervisor's wait with a [`Waker`]. The poll stays: a
@@ -7,7 +10,9 @@
 //! SIGCHLD of any child wakes every supervisor of the process (tests run several); a wake-up with
 //! nothing to reap costs one poll.
 
+use std::os::fd::{AsRawFd, BorrowedFd};
 use std::thread::JoinHandle;
+use std::time::Duration;
 
 use signal_hook::consts::SIGCHLD;
 use signal_hook::iterator::{Handle, Signals};
@@ -39,6 +44,36 @@ impl ChildWatch {
     }
 }
 
+/// Wakes the supervisor once `ready` (a child's readiness pipe) has something to read or is
+/// closed, or after `timeout` (the ready timeout: the poll handles that case). A thread of its
+/// own polls a duplicate of the descriptor, so the supervisor's [`crate::process::Proc`] keeps
+/// reading the line itself; the thread ends with the wake-up.
+pub fn watch_ready(ready: BorrowedFd<'_>, timeout: Duration, waker: Waker) -> std::io::Result<()> {
+    let fd = ready.try_clone_to_owned()?;
+    let ms = timeout.as_millis().min(i32::MAX as u128) as libc::c_int;
+    std::thread::Builder::new()
+        .name("ready-watch".into())
+        .spawn(move || {
+            let deadline = std::time::Instant::now() + timeout;
+            loop {
+                let mut pfd = libc::pollfd {
+                    fd: fd.as_raw_fd(),
+                    events: libc::POLLIN,
+                    revents: 0,
+                };
+                // SAFETY: one valid pollfd on a descriptor this thread owns.
+                let n = unsafe { libc::poll(&mut pfd, 1, ms) };
+                let interrupted = n < 0
+                    && std::io::Error::last_os_error().kind() == std::io::ErrorKind::Interrupted;
+                if !interrupted || std::time::Instant::now() >= deadline {
+                    break;
+                }
+            }
+            waker.wake();
+        })?;
+    Ok(())
+}
+
 impl Drop for ChildWatch {
     fn drop(&mut self) {
         self.handle.close();
@@ -50,7 +85,8 @@ impl Drop for ChildWatch {
 
 #[cfg(test)]
 mod tests {
-    use std::time::{Duration, Instant};
+    use std::os::fd::AsFd;
+    use std::time::Instant;
 
     use super::*;
     use crate::control::Server;
@@ -73,6 +109,35 @@ mod tests {
             t0.elapsed()
         );
         child.wait().unwrap();
+        drop(server);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_readiness_line_ends_the_supervisors_wait() {
+        let dir = exo_testkit::temp_dir("readywatch");
+        let server = Server::bind(&dir.join("run").join("c.sock")).unwrap();
+        let (r, w) = std::io::pipe().unwrap();
+        watch_ready(r.as_fd(), Duration::from_secs(30), server.waker()).unwrap();
+        let writer = std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(100));
+            use std::io::Write;
+            (&w).write_all(b"ready 1\n").unwrap();
+        });
+        let t0 = Instant::now();
+        // Without the watcher this waits the whole 30 s (no request comes).
+        assert!(server.next(Duration::from_secs(30)).is_none());
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "woken by the readiness line, not by the timeout ({:?})",
+            t0.elapsed()
+        );
+        writer.join().unwrap();
+        // The line is still there for the supervisor to read.
+        let mut line = String::new();
+        use std::io::Read;
+        (&r).take(8).read_to_string(&mut line).unwrap();
+        assert_eq!(line, "ready 1\n");
         drop(server);
         let _ = std::fs::remove_dir_all(&dir);
     }

@@ -26,7 +26,7 @@
 
 use std::fs::{File, OpenOptions};
 use std::io::{self, Read, Seek, SeekFrom, Write};
-use std::os::fd::{AsRawFd, OwnedFd, RawFd};
+use std::os::fd::{AsFd, AsRawFd, BorrowedFd, OwnedFd, RawFd};
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
@@ -172,6 +172,8 @@ pub struct Proc {
     ready: Option<OwnedFd>,
     ready_buf: Vec<u8>,
     tuning_failures: Vec<TuningFailure>,
+    /// The CPUs it was pinned to (`cpu_affinity` of its spec; empty: any).
+    cpus: Vec<usize>,
 }
 
 /// What [`spawn`] needs.
@@ -339,6 +341,7 @@ pub fn spawn(req: &SpawnRequest) -> Result<Proc, SupervisorError> {
         ready,
         ready_buf: Vec::new(),
         tuning_failures,
+        cpus: req.spec.tuning.cpu_affinity.clone(),
     })
 }
 
@@ -372,6 +375,16 @@ impl Proc {
     /// The tuning knobs the kernel refused for this start (the child runs without them).
     pub fn tuning_failures(&self) -> &[TuningFailure] {
         &self.tuning_failures
+    }
+
+    /// The CPUs it was started on (empty: any).
+    pub fn cpu_affinity(&self) -> &[usize] {
+        &self.cpus
+    }
+
+    /// The readiness pipe's read end, while the line has not come.
+    pub fn ready_fd(&self) -> Option<BorrowedFd<'_>> {
+        self.ready.as_ref().map(|fd| fd.as_fd())
     }
 
     /// Whether it is still waiting for the readiness line.

@@ -675,6 +675,7 @@ impl Supervisor {
     ) -> Result<u32, SupervisorError> {
         let prefix = &self.pipeline.bus_prefix;
         let timeout = self.pipeline.ready_timeout;
+        let waker = self.waker();
         let slot = &mut self.slots[i];
         let proc = process::spawn(&SpawnRequest {
             spec: &slot.spec,
@@ -709,6 +710,11 @@ impl Supervisor {
                 knob: f.knob.field(),
                 detail,
             });
+        }
+        if let (Some(fd), Some(waker)) = (proc.ready_fd(), waker)
+            && let Err(e) = crate::childwatch::watch_ready(fd, timeout, waker)
+        {
+            tracing::warn!(service = %slot.spec.name, pid, "cannot watch the readiness pipe ({e}): its ready line is read at the next poll");
         }
         slot.proc = Some(proc);
         // A (re)started actuator waits in its safe state for a control state newer than its

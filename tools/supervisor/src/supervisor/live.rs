@@ -281,6 +281,11 @@ impl Supervisor {
         }
     }
 
+    /// Ends the supervisor's wait early (a child's exit or readiness).
+    pub(super) fn waker(&self) -> Option<crate::control::Waker> {
+        self.live.as_ref().map(|l| l.server.waker())
+    }
+
     /// One pass of the live side: requests (waiting up to `timeout` for the first), the bus,
     /// the swap, the e-stops waiting for their confirmation.
     pub(super) fn poll_live(&mut self, timeout: Duration, events: &mut Vec<SupervisorEvent>) {
