@@ -9,31 +9,37 @@ pub struct Svc<'a> {
     pub name: &'a str,
     pub command: &'a str,
     pub args: &'a [&'a str],
+    /// More TOML lines of the service's table (e.g. `cpu_affinity = [0]`), or "".
+    pub more: &'a str,
 }
 
 /// The default four: actuate (emulated board), predict (`predict_args`), resample, acquire
-/// (`acquire_args`).
+/// (`acquire_args`), none with more settings.
 pub fn standard<'a>(predict_args: &'a [&'a str], acquire_args: &'a [&'a str]) -> Vec<Svc<'a>> {
     vec![
         Svc {
             name: "actuate",
             command: "exo-actuate",
             args: &["--board", "emulated"],
+            more: "",
         },
         Svc {
             name: "predict",
             command: "exo-predict",
             args: predict_args,
+            more: "",
         },
         Svc {
             name: "resample",
             command: "exo-resample",
             args: &[],
+            more: "",
         },
         Svc {
             name: "acquire",
             command: "exo-acquire",
             args: acquire_args,
+            more: "",
         },
     ]
 }
@@ -54,9 +60,10 @@ pub fn write(dir: &Path, prefix: &str, services: &[Svc], extra: &str) -> PathBuf
             .join(", ");
         text.push_str(&format!(
             "[[service]]\nname = \"{}\"\ncommand = {:?}\nargs = [{args}]\nrestart = \
-             \"on-failure\"\nrestart_delay_ms = 100\n",
+             \"on-failure\"\nrestart_delay_ms = 100\n{}\n",
             s.name,
-            bin(s.command).display().to_string()
+            bin(s.command).display().to_string(),
+            s.more
         ));
     }
     let p = dir.join("pipeline.toml");

@@ -147,6 +147,7 @@ fn start(tag: &str) -> Rig {
         name: "actuate",
         command: "exo-actuate",
         args: &["--board", &path],
+        more: "",
     }];
     let pipeline = pipelines::write(&dir, &prefix, &services, "");
     let supervisor = Proc::spawn(

@@ -125,12 +125,28 @@ impl Watch {
 }
 
 fn start(dir: &Path, prefix: &str) -> Proc {
-    let services = pipelines::standard(&["--min-horizon", "12"], &["--source", "sim"]);
+    start_pinned(dir, prefix, None)
+}
+
+/// With `cpus` = (the predictor's CPU, the standby's CPU): `cpu_affinity` and `[swap]
+/// standby_cpu_affinity`.
+fn start_pinned(dir: &Path, prefix: &str, cpus: Option<(usize, usize)>) -> Proc {
+    let (predict_cpus, standby_cpus) = match cpus {
+        Some((a, s)) => (
+            format!("cpu_affinity = [{a}]"),
+            format!("standby_cpu_affinity = [{s}]\n"),
+        ),
+        None => (String::new(), String::new()),
+    };
+    let mut services = pipelines::standard(&["--min-horizon", "12"], &["--source", "sim"]);
+    services[1].more = &predict_cpus;
     let p = pipelines::write(
         dir,
         prefix,
         &services,
-        "state_dir = \"state\"\n[swap]\nshadow_frames = 100\nstandby = true\n",
+        &format!(
+            "state_dir = \"state\"\n[swap]\nshadow_frames = 100\nstandby = true\n{standby_cpus}"
+        ),
     );
     Proc::spawn(
         "exo-supervisor",
@@ -225,13 +241,36 @@ fn kill9(pid: u32) -> u64 {
     t
 }
 
+/// The CPUs a process may run on (`Cpus_allowed_list` of /proc/PID/status), e.g. "1".
+fn cpus_of(pid: u32) -> String {
+    read(Path::new(&format!("/proc/{pid}/status")))
+        .lines()
+        .find_map(|l| l.strip_prefix("Cpus_allowed_list:"))
+        .map(|v| v.trim().to_string())
+        .unwrap_or_default()
+}
+
+/// With two CPUs the predictor is pinned to CPU 0 and its standby to CPU 1
+/// (`standby_cpu_affinity`), and the CPUs are checked before the kill and after the promotion.
 #[test]
 fn kill_9_of_the_active_predictor_mid_walk_costs_at_most_one_frame() {
     let dir = temp_dir("standby-kill");
     let prefix = unique_prefix();
     let mut w = Watch::new(&prefix);
-    let sup = start(&dir, &prefix);
+    let pinned = std::thread::available_parallelism().is_ok_and(|n| n.get() >= 2);
+    if !pinned {
+        eprintln!("one CPU: the standby's CPUs are not checked");
+    }
+    let sup = start_pinned(&dir, &prefix, pinned.then_some((0, 1)));
     let (active, standby) = walking_with_a_standby(&mut w, &prefix, &dir);
+    if pinned {
+        assert_eq!(cpus_of(active), "0", "the active predictor's CPUs");
+        assert_eq!(
+            cpus_of(standby),
+            "1",
+            "the standby's CPUs (standby_cpu_affinity)"
+        );
+    }
 
     // Frames from a little before the kill on.
     let t_kill = kill9(active);
@@ -281,7 +320,15 @@ fn kill_9_of_the_active_predictor_mid_walk_costs_at_most_one_frame() {
     let new_standby = eventually(Duration::from_secs(20), || {
         pids(&prefix).1.filter(|&p| p != standby && p != active)
     });
-    assert!(new_standby.is_some(), "no new standby\n{}", logs(&dir));
+    let Some(new_standby) = new_standby else {
+        panic!("no new standby\n{}", logs(&dir));
+    };
+    if pinned {
+        // The promoted standby stays where it ran; the new standby takes the other CPU, so the
+        // two never share a core.
+        assert_eq!(cpus_of(standby), "1", "the promoted standby's CPUs");
+        assert_eq!(cpus_of(new_standby), "0", "the new standby's CPUs");
+    }
     stop_clean(sup, w, &prefix, &dir);
 }
 

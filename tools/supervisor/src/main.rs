@@ -161,6 +161,15 @@ fn check(pipeline: &Pipeline) -> Result<()> {
             }
         }
     }
+    let sw = &pipeline.swap;
+    if let Some(svc) = &sw.service {
+        let standby = match (sw.standby, sw.standby_cpu_affinity.as_slice()) {
+            (false, _) => "no hot standby".to_string(),
+            (true, []) => "a hot standby (the service's CPUs)".to_string(),
+            (true, cpus) => format!("a hot standby on CPUs {cpus:?}"),
+        };
+        println!("swap: predictor service {svc:?} (live swaps), {standby}");
+    }
     if missing > 0 {
         bail!("{missing} command(s) not found");
     }

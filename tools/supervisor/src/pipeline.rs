@@ -32,6 +32,8 @@
 //! standby = false            # a hot standby: a second process of the predictor, same model,
 //!                            # acted on when the active one misses a frame, promoted at once
 //!                            # when it dies (see docs/robustness.md, "Hot standby")
+//! standby_cpu_affinity = [0] # optional: the standby's CPUs (default: the service's); the
+//!                            # two predictors then never share a core
 //! ```
 //!
 //! `[supervisor] control_socket = "path"` moves the control socket (default:
@@ -147,6 +149,10 @@ pub struct SwapSettings {
     pub timeout: Duration,
     /// Run a hot standby of the predictor service.
     pub standby: bool,
+    /// CPUs of the standby (empty: the service's `cpu_affinity`). The standby and the active
+    /// predictor then never share a core: a new standby takes whichever of the two CPU sets
+    /// the active process does not run on (after a promotion, the service's own).
+    pub standby_cpu_affinity: Vec<usize>,
 }
 
 impl SwapSettings {
@@ -162,6 +168,7 @@ impl SwapSettings {
             handover_margin_frames: DEFAULT_HANDOVER_MARGIN,
             timeout: Duration::from_millis(DEFAULT_SWAP_TIMEOUT_MS),
             standby: false,
+            standby_cpu_affinity: Vec::new(),
         }
     }
 }
@@ -234,6 +241,7 @@ struct RawSwap {
     handover_margin_frames: Option<Spanned<u64>>,
     timeout_ms: Option<Spanned<u64>>,
     standby: Option<Spanned<bool>>,
+    standby_cpu_affinity: Option<Spanned<Vec<Spanned<u64>>>>,
 }
 
 #[derive(Deserialize)]
@@ -399,8 +407,21 @@ fn check_tuning(
             ),
         ));
     }
-    if let Some((list, span)) = cpus {
-        let field = format!("service[{i}].cpu_affinity");
+    if let Some(cpus) = cpus {
+        check_cpus(ctx, &format!("service[{i}].cpu_affinity"), cpus)?;
+    }
+    Ok(())
+}
+
+/// A CPU list (`cpu_affinity`, `swap.standby_cpu_affinity`): not empty, each CPU in range and
+/// named once.
+fn check_cpus(
+    ctx: &Ctx,
+    field: &str,
+    (list, span): AtSpan<&[AtSpan<u64>]>,
+) -> Result<(), PipelineError> {
+    {
+        let field = field.to_string();
         if list.is_empty() {
             return Err(ctx.invalid(
                 span,
@@ -425,7 +446,7 @@ fn check_tuning(
                 return Err(ctx.invalid(
                     cspan.clone(),
                     format!("{field}[{j}]"),
-                    format!("CPU {c} is listed twice (also cpu_affinity[{k}])"),
+                    format!("CPU {c} is listed twice (also {field}[{k}])"),
                 ));
             }
         }
@@ -793,6 +814,28 @@ fn swap_section(
             }
             swap.standby = *v.get_ref();
         }
+        if let Some(l) = &w.standby_cpu_affinity {
+            let list: Vec<AtSpan<u64>> = l
+                .get_ref()
+                .iter()
+                .map(|c| (*c.get_ref(), Some(c.span())))
+                .collect();
+            check_cpus(
+                ctx,
+                "swap.standby_cpu_affinity",
+                (list.as_slice(), Some(l.span())),
+            )?;
+            if !swap.standby {
+                return Err(ctx.invalid(
+                    Some(l.span()),
+                    "swap.standby_cpu_affinity".into(),
+                    "CPUs for a standby that does not run: set swap.standby = true, or leave \
+                     the field out"
+                        .into(),
+                ));
+            }
+            swap.standby_cpu_affinity = list.iter().map(|(c, _)| *c as usize).collect();
+        }
     }
     Ok(swap)
 }
@@ -1115,5 +1158,39 @@ mod tests {
             e.contains("swap.standby") && e.contains("swap.service"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn the_standbys_cpus_are_checked_like_a_services() {
+        let svc = "[[service]]\nname='predict'\ncommand='x'\ncpu_affinity = [2]\n";
+        let parse =
+            |swap: &str| Pipeline::from_str(&format!("[swap]\n{swap}\n{svc}"), "/tmp/p.toml");
+        let p = parse("standby = true").unwrap();
+        assert!(p.swap.standby_cpu_affinity.is_empty());
+        let p = parse("standby = true\nstandby_cpu_affinity = [0, 3]").unwrap();
+        assert_eq!(p.swap.standby_cpu_affinity, vec![0, 3]);
+        for (swap, says) in [
+            (
+                "standby = true\nstandby_cpu_affinity = []",
+                "the CPU list is empty",
+            ),
+            (
+                "standby = true\nstandby_cpu_affinity = [1, 1]",
+                "listed twice",
+            ),
+            (
+                "standby = true\nstandby_cpu_affinity = [99999]",
+                "out of range",
+            ),
+            ("standby_cpu_affinity = [1]", "a standby that does not run"),
+        ] {
+            let e = parse(swap).unwrap_err().to_string();
+            assert!(
+                e.contains("swap.standby_cpu_affinity")
+                    && e.contains(says)
+                    && e.contains("p.toml:"),
+                "{swap}: {e}"
+            );
+        }
     }
 }

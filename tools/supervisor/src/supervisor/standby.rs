@@ -41,6 +41,17 @@ pub const HANG_FRAMES: u64 = 50;
 /// active predictions being seen.
 const PROMOTION_KEEP: Duration = Duration::from_millis(2_000);
 
+/// The CPUs of a new standby: `standby` (`[swap] standby_cpu_affinity`) unless the active
+/// process already runs there (it is a promoted standby), then the service's own `service`;
+/// with no standby CPUs named, the service's.
+fn standby_cpus(service: &[usize], standby: &[usize], active: &[usize]) -> Vec<usize> {
+    if standby.is_empty() || active == standby {
+        service.to_vec()
+    } else {
+        standby.to_vec()
+    }
+}
+
 /// One standby process.
 pub(crate) struct StandbyProc {
     proc: Proc,
@@ -327,7 +338,13 @@ impl Supervisor {
         }
         let ready_timeout = self.pipeline.ready_timeout;
         let prefix = self.pipeline.bus_prefix.clone();
-        let Self { live, slots, .. } = self;
+        let Self {
+            live,
+            slots,
+            pipeline,
+            ..
+        } = self;
+        let standby_cpu_affinity = &pipeline.swap.standby_cpu_affinity;
         let (Some(live), slot) = (live.as_mut(), &mut slots[i]) else {
             return;
         };
@@ -410,6 +427,11 @@ impl Supervisor {
         {
             let mut spec = slot.spec.clone();
             spec.args = args_with(&slot.spec.args, &model_of(&slot.spec.args), Some("standby"));
+            spec.tuning.cpu_affinity = standby_cpus(
+                &slot.spec.tuning.cpu_affinity,
+                standby_cpu_affinity,
+                slot.proc.as_ref().map_or(&[], Proc::cpu_affinity),
+            );
             match process::spawn(&SpawnRequest {
                 spec: &spec,
                 program: &slot.program,
@@ -475,5 +497,22 @@ fn nix_kill(pid: u32) -> std::io::Result<()> {
         Ok(())
     } else {
         Err(std::io::Error::last_os_error())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::standby_cpus;
+
+    #[test]
+    fn a_new_standby_never_shares_the_active_predictors_cpus() {
+        // No standby CPUs: the service's, whoever is active.
+        assert_eq!(standby_cpus(&[2], &[], &[2]), vec![2]);
+        // The active one on the service's CPUs: the standby's.
+        assert_eq!(standby_cpus(&[2], &[0], &[2]), vec![0]);
+        // A promoted standby is active on the standby's CPUs: the new one takes the service's.
+        assert_eq!(standby_cpus(&[2], &[0], &[0]), vec![2]);
+        // No active process known (not pinned): the standby's.
+        assert_eq!(standby_cpus(&[2], &[0], &[]), vec![0]);
     }
 }
