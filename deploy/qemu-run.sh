@@ -5,7 +5,16 @@
 #
 # On an aarch64 machine (the Pi itself) it runs PROGRAM directly; elsewhere under
 # qemu-aarch64-static (Debian package qemu-user-static) with the target's libraries from
-# $QEMU_LD_PREFIX (default /usr/aarch64-linux-gnu, from Debian's libc6-arm64-cross).
+# $QEMU_LD_PREFIX. Default: / when Debian's multiarch libc6:arm64 is installed
+# (/lib/ld-linux-aarch64.so.1; the Debian recipe of docs/deploy-pi.md §2 pulls it in with
+# libstd-rust-web-dev:arm64), else /usr/aarch64-linux-gnu (libc6-arm64-cross).
+#
+# Never a mix of the two: with the prefix /usr/aarch64-linux-gnu, ld.so (the cross package's)
+# still looks in /lib/aarch64-linux-gnu first, qemu falls back to the host's path there, and
+# the multiarch libc.so.6 of another build is loaded beside the cross ld.so. Their private
+# state differs: the first pthread_create loops for ever in glibc's stack cache (a C program
+# that starts one thread hangs at 100 % CPU; found with qemu's -d in_asm). That was the
+# "exo spins after starting 4 services" of the qemu check.
 # It is the cargo `runner` of aarch64-unknown-linux-gnu in .cargo/config.toml, so
 # `cargo test --target aarch64-unknown-linux-gnu` runs the test binaries under qemu, and the
 # wrapper the qemu check (deploy/qemu-check.sh) puts in place of each service binary.
@@ -36,9 +45,15 @@ fi
     echo "qemu-run.sh: neither qemu-aarch64-static nor qemu-aarch64 found (sudo apt-get install qemu-user-static)" >&2
     exit 127
 }
-LD_PREFIX=${QEMU_LD_PREFIX:-/usr/aarch64-linux-gnu}
+if [ -n "${QEMU_LD_PREFIX:-}" ]; then
+    LD_PREFIX=$QEMU_LD_PREFIX
+elif [ -e /lib/ld-linux-aarch64.so.1 ] && [ -e /lib/aarch64-linux-gnu/libc.so.6 ]; then
+    LD_PREFIX=/
+else
+    LD_PREFIX=/usr/aarch64-linux-gnu
+fi
 [ -e "$LD_PREFIX/lib/ld-linux-aarch64.so.1" ] || {
-    echo "qemu-run.sh: $LD_PREFIX/lib/ld-linux-aarch64.so.1 missing: the target's C library is needed (sudo apt-get install libc6-dev-arm64-cross), or set QEMU_LD_PREFIX" >&2
+    echo "qemu-run.sh: ${LD_PREFIX%/}/lib/ld-linux-aarch64.so.1 missing: the target's C library is needed (sudo apt-get install libc6:arm64, or libc6-dev-arm64-cross), or set QEMU_LD_PREFIX" >&2
     exit 127
 }
 if [ -n "${EXO_QEMU_PRELOAD:-}" ]; then
