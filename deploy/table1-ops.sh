@@ -52,5 +52,10 @@ printf '%s\n' "$rows" | while read -r n us paper; do
     exps=$(( n * 5 * H ))
     est=$(awk -v m="$frame" -v e="$exps" -v g="$GHZ" -v r="$MAC_PER_CYCLE" -v c="$CYCLES_PER_EXP" \
         'BEGIN { printf "%.0f", (m / r + e * c) / (g * 1000) }')
+    # the run's time to 0.1 µs (jq prints the float as it is stored)
+    case "$us" in
+        -) ;;
+        *) us=$(awk -v u="$us" 'BEGIN { printf "%.1f", u }') ;;
+    esac
     printf '%4s %14s %14s %10s %16s %14s %12s\n' "$n" "$frame" "$window" "$exps" "$est" "$us" "$paper"
 done
