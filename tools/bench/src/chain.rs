@@ -95,6 +95,19 @@ pub struct ChainConfig {
     /// CPUs the benchmark's observer (its main thread) is confined to during the run (empty:
     /// unchanged). The publisher thread plays acquire and gets `tuning` instead.
     pub bench_cpus: Vec<usize>,
+    /// One service in spin mode (`wait = "spin"`) on a CPU of its own; the other services get
+    /// the other CPUs.
+    pub spin: Option<Spin>,
+}
+
+/// A service of the chain that busy-polls ([`exo_shared::runner::WaitMode::Spin`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Spin {
+    pub service: &'static str,
+    /// Its CPU, which no other service of the chain gets.
+    pub cpu: usize,
+    /// CPUs of the other services.
+    pub others: Vec<usize>,
 }
 
 /// How long and with what a run goes.
@@ -367,6 +380,17 @@ pub fn pipeline(cfg: &ChainConfig, plan: &ChainPlan, prefix: &str) -> Result<Pip
             _ => {}
         }
         s.tuning = cfg.tuning.clone();
+        if let Some(spin) = &cfg.spin {
+            if s.name == spin.service {
+                s.tuning.cpu_affinity = vec![spin.cpu];
+                s.env.insert(
+                    exo_shared::runner::WAIT_ENV.to_string(),
+                    exo_shared::runner::WaitMode::Spin.name().to_string(),
+                );
+            } else {
+                s.tuning.cpu_affinity = spin.others.clone();
+            }
+        }
         // The benchmark itself logs at warn (see main); the services keep their usual level.
         s.env.insert("RUST_LOG".into(), "info".into());
     }
@@ -842,6 +866,7 @@ pub fn write_random_model(path: &Path) -> Result<(), BenchError> {
 mod tests {
     use super::*;
     use bytemuck::Zeroable;
+    use exo_shared::runner::WAIT_ENV;
 
     const US: u64 = 1_000;
 
@@ -952,6 +977,7 @@ mod tests {
                 lock_memory: false,
             },
             bench_cpus: vec![],
+            spin: None,
         };
         let plan = ChainPlan {
             duration: Duration::from_secs(1),
@@ -969,5 +995,34 @@ mod tests {
         assert_eq!(p.services[1].args, ["--model", "/m/x.safetensors"]);
         assert_eq!(p.services[2].command, "/opt/exo/bin/exo-resample");
         assert!(p.services.iter().all(|s| s.tuning == cfg.tuning));
+        assert!(p.services.iter().all(|s| !s.env.contains_key(WAIT_ENV)));
+
+        // Spin mode: the predictor alone on its CPU, busy-polling; the others elsewhere.
+        let cfg = ChainConfig {
+            name: "spin".into(),
+            tuning: Tuning::default(),
+            bench_cpus: vec![0],
+            spin: Some(Spin {
+                service: "predict",
+                cpu: 1,
+                others: vec![0],
+            }),
+        };
+        let p = pipeline(&cfg, &plan, "xbtest_").unwrap();
+        for s in &p.services {
+            let spins = s.name == "predict";
+            assert_eq!(
+                s.tuning.cpu_affinity,
+                if spins { [1] } else { [0] },
+                "{}",
+                s.name
+            );
+            assert_eq!(
+                s.env.get(WAIT_ENV).map(String::as_str),
+                spins.then_some("spin"),
+                "{}",
+                s.name
+            );
+        }
     }
 }

@@ -10,7 +10,7 @@ use std::time::Duration;
 
 use anyhow::{Context, bail};
 use clap::{Parser, Subcommand, ValueEnum};
-use exo_bench::chain::{self, ChainConfig, ChainPlan, ModelChoice};
+use exo_bench::chain::{self, ChainConfig, ChainPlan, ModelChoice, Spin};
 use exo_bench::hop::{self, Mech, Plan};
 use exo_bench::report::{ChainResult, HopCollect, Report};
 use exo_bench::{BenchError, sys, table1};
@@ -42,8 +42,8 @@ enum Part {
 struct Args {
     #[command(subcommand)]
     cmd: Option<Cmd>,
-    /// A short run (about 35 s here): fewer repetitions and messages, chain baseline and
-    /// rt+pinned only.
+    /// A short run (about 45 s here): fewer repetitions and messages, chain baseline,
+    /// rt+pinned and spin:predict only.
     #[arg(long)]
     quick: bool,
     /// Only these parts (comma separated).
@@ -204,6 +204,7 @@ fn configs(args: &Args) -> anyhow::Result<Vec<ChainConfig>> {
         name: "baseline".into(),
         tuning: Tuning::default(),
         bench_cpus: vec![],
+        spin: None,
     }];
     if args.baseline_only {
         return Ok(v);
@@ -217,6 +218,7 @@ fn configs(args: &Args) -> anyhow::Result<Vec<ChainConfig>> {
             name: "rt".into(),
             tuning: rt.clone(),
             bench_cpus: vec![],
+            spin: None,
         });
     }
     let service_cpus = if args.service_cpus.is_empty() {
@@ -235,7 +237,25 @@ fn configs(args: &Args) -> anyhow::Result<Vec<ChainConfig>> {
             ..rt
         },
         bench_cpus,
+        spin: None,
     });
+    // The predictor busy-polling on the last CPU (`wait = "spin"`), everything else on the
+    // others: event mode against spin mode for the hop frame → prediction. Without SCHED_FIFO:
+    // a real-time task that never sleeps is throttled by the kernel for 50 ms of every second
+    // (`kernel.sched_rt_runtime_us`, see docs/deploy-pi.md), which is no way to measure it.
+    if n_cpus >= 2 {
+        let others: Vec<usize> = (0..n_cpus - 1).collect();
+        v.push(ChainConfig {
+            name: exo_bench::report::SPIN_CONFIG.into(),
+            tuning: Tuning::default(),
+            bench_cpus: others.clone(),
+            spin: Some(Spin {
+                service: "predict",
+                cpu: n_cpus - 1,
+                others,
+            }),
+        });
+    }
     Ok(v)
 }
 

@@ -235,6 +235,45 @@ pub struct Report {
 /// on an otherwise idle machine.
 pub const BUSY_IDLE_PERCENT: f64 = 85.0;
 
+/// The chain configuration with the predictor in spin mode (`exo-bench`'s `spin:predict`).
+pub const SPIN_CONFIG: &str = "spin:predict";
+
+/// The software chain's p99 of one configuration: sample → prediction (per frame) +
+/// prediction → actuator + actuator send (per command), and how it was made up.
+fn chain_p99(name: &str, c: &ChainResult) -> (Option<f64>, String) {
+    let p99 = |h: &str| c.hops.get(h).filter(|r| r.runs > 0).map(|r| r.p99.median);
+    let per_cmd = c.hops.get("chain").filter(|h| h.runs > 0);
+    let direct = per_cmd.map_or(String::new(), |h| {
+        format!(
+            "; measured directly per assist command: p99 {} µs over {} commands",
+            fmt_us(h.p99.median),
+            h.samples
+        )
+    });
+    match (
+        p99("raw→prediction"),
+        p99("prediction→actuator"),
+        p99("actuator send"),
+    ) {
+        (Some(a), Some(b), Some(d)) => (
+            Some(a + b + d),
+            format!(
+                "config {name}: p99 of sample→prediction (per frame) + prediction→actuator + actuator send (per command): {} + {} + {} µs{direct}",
+                fmt_us(a),
+                fmt_us(b),
+                fmt_us(d)
+            ),
+        ),
+        (Some(a), _, _) => (
+            Some(a),
+            format!(
+                "config {name}: sample → prediction only: no assist command was sent, so the actuator part is not in it"
+            ),
+        ),
+        _ => (None, format!("config {name}: nothing timed")),
+    }
+}
+
 impl Report {
     /// Fills [`Report::hop_ratios`] from the hop results.
     pub fn compute_ratios(&mut self) {
@@ -278,39 +317,7 @@ impl Report {
             .first()
             .and_then(|n| self.chain.get(n).map(|c| (n.clone(), c)));
         let (chain_value, chain_note) = match &base {
-            Some((name, c)) => {
-                let p99 = |h: &str| c.hops.get(h).filter(|r| r.runs > 0).map(|r| r.p99.median);
-                let per_cmd = c.hops.get("chain").filter(|h| h.runs > 0);
-                let direct = per_cmd.map_or(String::new(), |h| {
-                    format!(
-                        "; measured directly per assist command: p99 {} µs over {} commands",
-                        fmt_us(h.p99.median),
-                        h.samples
-                    )
-                });
-                match (
-                    p99("raw→prediction"),
-                    p99("prediction→actuator"),
-                    p99("actuator send"),
-                ) {
-                    (Some(a), Some(b), Some(d)) => (
-                        Some(a + b + d),
-                        format!(
-                            "config {name}: p99 of sample→prediction (per frame) + prediction→actuator + actuator send (per command): {} + {} + {} µs{direct}",
-                            fmt_us(a),
-                            fmt_us(b),
-                            fmt_us(d)
-                        ),
-                    ),
-                    (Some(a), _, _) => (
-                        Some(a),
-                        format!(
-                            "config {name}: sample → prediction only: no assist command was sent, so the actuator part is not in it"
-                        ),
-                    ),
-                    _ => (None, format!("config {name}: nothing timed")),
-                }
-            }
+            Some((name, c)) => chain_p99(name, c),
             None => (None, "chain not run".into()),
         };
         self.targets.push(Target::new(
@@ -329,9 +336,50 @@ impl Report {
             cpu,
             10.0,
             "% of one core",
-            base.map_or("chain not run".into(), |(n, _)| {
+            base.as_ref().map_or("chain not run".into(), |(n, _)| {
                 format!("config {n}: resample + predict + actuate (with its emulated board thread)")
             }),
+        ));
+        // What the predict stage adds to its compute (wake-up, copies, publishing): frame →
+        // prediction p50 minus compute p50, in event mode and in spin mode.
+        let spin = self
+            .chain
+            .get(SPIN_CONFIG)
+            .map(|c| (SPIN_CONFIG.to_string(), c));
+        for (what, cfg) in [("event mode", &base), ("spin mode", &spin)] {
+            let value = cfg.as_ref().and_then(|(_, c)| {
+                let p50 = |h: &str| c.hops.get(h).filter(|r| r.runs > 0).map(|r| r.p50.median);
+                Some(p50("frame→prediction")? - p50("compute")?)
+            });
+            self.targets.push(Target::new(
+                &format!("predict stage beyond its compute, p50, {what}"),
+                value,
+                30.0,
+                "µs",
+                cfg.as_ref().map_or("not run".into(), |(n, _)| {
+                    format!("config {n}: frame→prediction p50 − compute p50")
+                }),
+            ));
+        }
+        let (spin_value, spin_note) = match &spin {
+            Some((name, c)) => {
+                let (v, note) = chain_p99(name, c);
+                (
+                    v,
+                    format!(
+                        "{note}; only the predictor spins here (one CPU of its own), resample and \
+                         actuate wait on events"
+                    ),
+                )
+            }
+            None => (None, format!("config {SPIN_CONFIG} not run (needs 2 CPUs)")),
+        };
+        self.targets.push(Target::new(
+            "software chain p99, spin mode (median over runs)",
+            spin_value,
+            50.0,
+            "µs",
+            spin_note,
         ));
     }
 
@@ -648,6 +696,61 @@ mod tests {
     use super::*;
     use crate::chain::CpuUse;
     use exo_observe::stats::Summary;
+
+    #[test]
+    fn the_spin_config_gets_its_own_targets_and_the_stage_overhead_is_beyond_compute() {
+        let s = |p50: u64, p99: u64| Summary {
+            count: 100,
+            p50_ns: p50,
+            p99_ns: p99,
+            max_ns: p99,
+            mean_ns: 0.0,
+        };
+        let run = |f2p: u64, compute: u64, raw2p: u64| {
+            let mut run = ChainRun::default();
+            run.hops.insert("frame→prediction", s(f2p, f2p * 2));
+            run.hops.insert("compute", s(compute, compute));
+            run.hops.insert("raw→prediction", s(raw2p, raw2p * 2));
+            run.hops.insert("prediction→actuator", s(5_000, 10_000));
+            run.hops.insert("actuator send", s(5_000, 10_000));
+            run
+        };
+        let mut r = Report {
+            chain_order: vec!["baseline".into(), SPIN_CONFIG.into()],
+            ..Report::default()
+        };
+        for (name, rn) in [
+            ("baseline", run(50_000, 10_000, 100_000)),
+            (SPIN_CONFIG, run(12_000, 8_000, 15_000)),
+        ] {
+            r.chain.insert(
+                name.into(),
+                ChainResult::from_runs(String::new(), String::new(), &[rn]),
+            );
+        }
+        r.compute_targets();
+        let t = |name: &str| r.targets.iter().find(|t| t.name == name).unwrap();
+        let event = t("predict stage beyond its compute, p50, event mode");
+        assert_eq!((event.value, event.pass), (Some(40.0), Some(false)));
+        let spin = t("predict stage beyond its compute, p50, spin mode");
+        assert_eq!((spin.value, spin.pass), (Some(4.0), Some(true)));
+        // 2 × 15 + 10 + 10 µs
+        let chain = t("software chain p99, spin mode (median over runs)");
+        assert_eq!((chain.value, chain.pass), (Some(50.0), Some(false)));
+        assert!(
+            chain.note.contains("only the predictor spins"),
+            "{}",
+            chain.note
+        );
+        // Without the spin config: not measured, and said why.
+        r.chain.remove(SPIN_CONFIG);
+        r.compute_targets();
+        let t = |name: &str| r.targets.iter().find(|t| t.name == name).unwrap();
+        assert_eq!(
+            t("software chain p99, spin mode (median over runs)").pass,
+            None
+        );
+    }
 
     #[test]
     fn targets_use_the_first_config_and_fall_back_to_frames() {

@@ -83,13 +83,12 @@ fn quick_hop_and_table1_report_parses() {
     assert_eq!(ns, [1, 10, 20, 30, 40]);
     assert_eq!(t1[2]["paper_pi3b_ms"], 24.0);
     let targets = r["targets"].as_array().unwrap();
-    assert_eq!(targets.len(), 3);
+    // compute; chain p99; CPU; the predict stage beyond compute, event and spin; chain p99 spin
+    assert_eq!(targets.len(), 6);
     assert!(targets[0]["pass"].is_boolean(), "{:#}", targets[0]);
-    assert!(
-        targets[1]["pass"].is_null(),
-        "chain not run: {:#}",
-        targets[1]
-    );
+    for t in &targets[1..] {
+        assert!(t["pass"].is_null(), "chain not run: {t:#}");
+    }
     assert_clean(&r);
 }
 
