@@ -2,11 +2,63 @@
 //! FC) and of one `push_frame` (normalisation + input projection), for the paper's network
 //! (2 IMUs = 12 inputs, LSTM 32, FC 16, 6 outputs) at n = 1, 10, 20, 30, 40.
 //!
-//! `cargo bench -p exo-predict --bench predict`
+//! The group `parts` times the two parts of one recurrent step on every kernel of this CPU:
+//! the product `z += Wᵀ h` (32 × 128 multiply-adds) and the cells (the gates' non-linearities
+//! and the state update of 32 units); a prediction at n = 20 does 19 of each plus the input
+//! projection and the FC layers, so these say where its time goes.
+//!
+//! `cargo bench -p exo-predict --bench predict` (`-- parts` for the split only)
 
 use criterion::{BenchmarkId, Criterion, black_box, criterion_group, criterion_main};
+use exo_predict::kernels::{Kernel, Ops};
 use exo_predict::lstm::Predictor;
 use exo_predict::model::testing::random_model;
+
+/// The paper's hidden size.
+const H: usize = 32;
+
+fn parts(c: &mut Criterion) {
+    let mut g = c.benchmark_group("parts");
+    // Weights and states in the range the bundled model sees (|z| of a few units).
+    let wt: Vec<f32> = (0..H * 4 * H)
+        .map(|i| ((i as f32) * 0.731).sin() * 0.2)
+        .collect();
+    let h: Vec<f32> = (0..H).map(|i| ((i as f32) * 0.37).cos() * 0.8).collect();
+    let z0: Vec<f32> = (0..4 * H)
+        .map(|i| ((i as f32) * 0.11).sin() * 2.0)
+        .collect();
+    // What each iteration below spends besides the kernel: restoring its inputs.
+    let mut z = z0.clone();
+    let mut cs = vec![0.1f32; H];
+    g.bench_function("inputs restored (subtract from the rows below)", |b| {
+        b.iter(|| {
+            z.copy_from_slice(black_box(&z0));
+            cs.fill(black_box(0.1));
+            black_box((&z, &cs));
+        })
+    });
+    for kernel in Kernel::available() {
+        let ops = Ops::new(kernel).expect("an available kernel");
+        let mut z = z0.clone();
+        g.bench_function(BenchmarkId::new("recurrent product", kernel.name()), |b| {
+            b.iter(|| {
+                z.copy_from_slice(&z0);
+                ops.recurrent(black_box(&mut z), black_box(&h), black_box(&wt), 1);
+                black_box(&z);
+            })
+        });
+        let (mut cs, mut hs) = (vec![0.1f32; H], vec![0f32; H]);
+        g.bench_function(BenchmarkId::new("cells", kernel.name()), |b| {
+            b.iter(|| {
+                z.copy_from_slice(&z0);
+                ops.cells(black_box(&mut z), black_box(&mut cs), black_box(&mut hs), 1);
+                cs.fill(0.1);
+                black_box(&hs);
+            })
+        });
+    }
+    g.finish();
+}
 
 fn bench(c: &mut Criterion) {
     let mut g = c.benchmark_group("predict");
@@ -35,5 +87,5 @@ fn bench(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, bench);
+criterion_group!(benches, bench, parts);
 criterion_main!(benches);

@@ -158,8 +158,10 @@ type DenseFn = fn(&mut [f32], &[f32], &[f32]);
 type CellsFn = fn(&mut [f32], &mut [f32], &mut [f32], usize);
 
 /// The functions of one kernel, chosen once (no per-call dispatch beyond an indirect call).
+/// Public for the benchmarks that time the parts of a prediction one by one
+/// (`benches/predict.rs`, group `parts`); the predictor builds its own.
 #[derive(Clone, Copy)]
-pub(crate) struct Ops {
+pub struct Ops {
     kernel: Kernel,
     recurrent: RecurrentFn,
     dense: DenseFn,
@@ -176,7 +178,7 @@ impl Ops {
     /// The functions of `kernel`, if this CPU can run it. This check is what makes the
     /// `unsafe` calls in the wrappers below sound: a wrapper of a kernel is only reachable
     /// through an `Ops` built here after `is_available` returned true.
-    pub(crate) fn new(kernel: Kernel) -> Result<Ops, KernelError> {
+    pub fn new(kernel: Kernel) -> Result<Ops, KernelError> {
         if !kernel.is_available() {
             return Err(KernelError::Unavailable(kernel));
         }
@@ -199,20 +201,20 @@ impl Ops {
         })
     }
 
-    pub(crate) fn kernel(&self) -> Kernel {
+    pub fn kernel(&self) -> Kernel {
         self.kernel
     }
 
     /// `z[r] += Wᵀ h[r]` for `rows` rows: `z` [rows][g], `h` [rows][hd], `wt` [hd][g].
     #[inline]
-    pub(crate) fn recurrent(&self, z: &mut [f32], h: &[f32], wt: &[f32], rows: usize) {
+    pub fn recurrent(&self, z: &mut [f32], h: &[f32], wt: &[f32], rows: usize) {
         check_product(z.len(), h.len(), wt.len(), rows);
         (self.recurrent)(z, h, wt, rows)
     }
 
     /// `y += Wᵀ x`, `wt` [x.len()][y.len()].
     #[inline]
-    pub(crate) fn dense(&self, y: &mut [f32], x: &[f32], wt: &[f32]) {
+    pub fn dense(&self, y: &mut [f32], x: &[f32], wt: &[f32]) {
         check_product(y.len(), x.len(), wt.len(), 1);
         (self.dense)(y, x, wt)
     }
@@ -220,7 +222,7 @@ impl Ops {
     /// The LSTM cells of `rows` rows: `z` [rows][4H] (gates i, f, g, o; used as scratch), `c`
     /// and `h` [rows][H] updated in place.
     #[inline]
-    pub(crate) fn cells(&self, z: &mut [f32], c: &mut [f32], h: &mut [f32], rows: usize) {
+    pub fn cells(&self, z: &mut [f32], c: &mut [f32], h: &mut [f32], rows: usize) {
         assert!(
             rows > 0
                 && c.len().is_multiple_of(rows)
