@@ -31,6 +31,11 @@ set -eu
 
 [ $# -ge 1 ] || { echo "qemu-run.sh: usage: qemu-run.sh PROGRAM [ARGS...]" >&2; exit 2; }
 
+# qemu says nothing of a program it cannot open: say it here
+case "$1" in
+    */*) [ -f "$1" ] && [ -x "$1" ] || { echo "qemu-run.sh: $1: not an executable file" >&2; exit 127; } ;;
+esac
+
 if [ "$(uname -m)" = aarch64 ]; then
     exec "$@"
 fi

@@ -10,14 +10,15 @@
 //! SIGCHLD of any child wakes every supervisor of the process (tests run several); a wake-up with
 //! nothing to reap costs one poll.
 
-use std::os::fd::{AsRawFd, BorrowedFd};
+use std::os::fd::{AsFd, BorrowedFd};
 use std::thread::JoinHandle;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use signal_hook::consts::SIGCHLD;
 use signal_hook::iterator::{Handle, Signals};
 
 use crate::control::Waker;
+use crate::process::wait_readable;
 
 /// The SIGCHLD watcher; stops its thread when dropped.
 pub struct ChildWatch {
@@ -50,22 +51,17 @@ impl ChildWatch {
 /// reading the line itself; the thread ends with the wake-up.
 pub fn watch_ready(ready: BorrowedFd<'_>, timeout: Duration, waker: Waker) -> std::io::Result<()> {
     let fd = ready.try_clone_to_owned()?;
-    let ms = timeout.as_millis().min(i32::MAX as u128) as libc::c_int;
     std::thread::Builder::new()
         .name("ready-watch".into())
         .spawn(move || {
-            let deadline = std::time::Instant::now() + timeout;
-            loop {
-                let mut pfd = libc::pollfd {
-                    fd: fd.as_raw_fd(),
-                    events: libc::POLLIN,
-                    revents: 0,
-                };
-                // SAFETY: one valid pollfd on a descriptor this thread owns.
-                let n = unsafe { libc::poll(&mut pfd, 1, ms) };
-                let interrupted = n < 0
-                    && std::io::Error::last_os_error().kind() == std::io::ErrorKind::Interrupted;
-                if !interrupted || std::time::Instant::now() >= deadline {
+            let deadline = Instant::now() + timeout;
+            // A signal ends a wait early: wait again for what is left (an error ends it, the
+            // poll reads the pipe then).
+            while let Ok(false) = wait_readable(
+                fd.as_fd(),
+                deadline.saturating_duration_since(Instant::now()),
+            ) {
+                if Instant::now() >= deadline {
                     break;
                 }
             }
@@ -85,11 +81,20 @@ impl Drop for ChildWatch {
 
 #[cfg(test)]
 mod tests {
-    use std::os::fd::AsFd;
-    use std::time::Instant;
-
     use super::*;
     use crate::control::Server;
+
+    /// The server's wait ends well before its 30 s timeout (no request comes: only a wake-up
+    /// can end it), because of `what`.
+    fn woken_early(server: &Server, what: &str) {
+        let t0 = Instant::now();
+        assert!(server.next(Duration::from_secs(30)).is_none());
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "woken by {what}, not by the timeout ({:?})",
+            t0.elapsed()
+        );
+    }
 
     #[test]
     fn a_child_that_exits_ends_the_supervisors_wait() {
@@ -100,14 +105,8 @@ mod tests {
             .arg("0.1")
             .spawn()
             .unwrap();
-        let t0 = Instant::now();
-        // Without the watcher this waits the whole 30 s (no request comes).
-        assert!(server.next(Duration::from_secs(30)).is_none());
-        assert!(
-            t0.elapsed() < Duration::from_secs(20),
-            "woken by the child's exit, not by the timeout ({:?})",
-            t0.elapsed()
-        );
+        // Without the watcher this waits the whole 30 s.
+        woken_early(&server, "the child's exit");
         child.wait().unwrap();
         drop(server);
         let _ = std::fs::remove_dir_all(&dir);
@@ -124,14 +123,8 @@ mod tests {
             use std::io::Write;
             (&w).write_all(b"ready 1\n").unwrap();
         });
-        let t0 = Instant::now();
-        // Without the watcher this waits the whole 30 s (no request comes).
-        assert!(server.next(Duration::from_secs(30)).is_none());
-        assert!(
-            t0.elapsed() < Duration::from_secs(20),
-            "woken by the readiness line, not by the timeout ({:?})",
-            t0.elapsed()
-        );
+        // Without the watcher this waits the whole 30 s.
+        woken_early(&server, "the readiness line");
         writer.join().unwrap();
         // The line is still there for the supervisor to read.
         let mut line = String::new();

@@ -420,35 +420,32 @@ fn check_cpus(
     field: &str,
     (list, span): AtSpan<&[AtSpan<u64>]>,
 ) -> Result<(), PipelineError> {
-    {
-        let field = field.to_string();
-        if list.is_empty() {
+    if list.is_empty() {
+        return Err(ctx.invalid(
+            span,
+            field.to_string(),
+            "the CPU list is empty: name at least one CPU, or leave the field out to run on any \
+             CPU"
+            .into(),
+        ));
+    }
+    for (j, (c, cspan)) in list.iter().enumerate() {
+        if *c >= tuning::MAX_CPUS {
             return Err(ctx.invalid(
-                span,
-                field,
-                "the CPU list is empty: name at least one CPU, or leave the field out to run \
-                 on any CPU"
-                    .into(),
+                cspan.clone(),
+                format!("{field}[{j}]"),
+                format!(
+                    "CPU {c} is out of range: expected 0..={}",
+                    tuning::MAX_CPUS - 1
+                ),
             ));
         }
-        for (j, (c, cspan)) in list.iter().enumerate() {
-            if *c >= tuning::MAX_CPUS {
-                return Err(ctx.invalid(
-                    cspan.clone(),
-                    format!("{field}[{j}]"),
-                    format!(
-                        "CPU {c} is out of range: expected 0..={}",
-                        tuning::MAX_CPUS - 1
-                    ),
-                ));
-            }
-            if let Some(k) = list[..j].iter().position(|(d, _)| d == c) {
-                return Err(ctx.invalid(
-                    cspan.clone(),
-                    format!("{field}[{j}]"),
-                    format!("CPU {c} is listed twice (also {field}[{k}])"),
-                ));
-            }
+        if let Some(k) = list[..j].iter().position(|(d, _)| d == c) {
+            return Err(ctx.invalid(
+                cspan.clone(),
+                format!("{field}[{j}]"),
+                format!("CPU {c} is listed twice (also {field}[{k}])"),
+            ));
         }
     }
     Ok(())

@@ -345,6 +345,28 @@ pub fn spawn(req: &SpawnRequest) -> Result<Proc, SupervisorError> {
     })
 }
 
+/// Waits up to `timeout` until `fd` has something to read or is closed (`true`), else
+/// `false`; a signal that interrupts the wait ends it early with `false`.
+pub(crate) fn wait_readable(fd: BorrowedFd<'_>, timeout: Duration) -> io::Result<bool> {
+    let mut pfd = libc::pollfd {
+        fd: fd.as_raw_fd(),
+        events: libc::POLLIN,
+        revents: 0,
+    };
+    let ms = timeout.as_millis().min(i32::MAX as u128) as libc::c_int;
+    // SAFETY: one valid pollfd on a descriptor borrowed for the call.
+    let n = unsafe { libc::poll(&mut pfd, 1, ms) };
+    if n < 0 {
+        let e = io::Error::last_os_error();
+        return if e.kind() == io::ErrorKind::Interrupted {
+            Ok(false)
+        } else {
+            Err(e)
+        };
+    }
+    Ok(n > 0)
+}
+
 /// Sends `sig` to the child's process group (or, if it left the group, to the child).
 fn signal(pid: u32, sig: libc::c_int) {
     let pid = pid as libc::pid_t;
@@ -398,30 +420,15 @@ impl Proc {
         let Some(fd) = &self.ready else {
             return Ok(ReadyCheck::Pending);
         };
-        let mut pfd = libc::pollfd {
-            fd: fd.as_raw_fd(),
-            events: libc::POLLIN,
-            revents: 0,
-        };
-        let ms = timeout.as_millis().min(i32::MAX as u128) as libc::c_int;
-        // SAFETY: one valid pollfd.
-        let n = unsafe { libc::poll(&mut pfd, 1, ms) };
-        if n < 0 {
-            let e = io::Error::last_os_error();
-            return if e.kind() == io::ErrorKind::Interrupted {
-                Ok(ReadyCheck::Pending)
-            } else {
-                Err(e)
-            };
-        }
-        if n == 0 {
+        if !wait_readable(fd.as_fd(), timeout)? {
             return Ok(ReadyCheck::Pending);
         }
+        let fd = fd.as_raw_fd();
         let mut buf = [0u8; 128];
         let mut closed = false;
         loop {
             // SAFETY: reading into a valid stack buffer from our non-blocking descriptor.
-            let r = unsafe { libc::read(pfd.fd, buf.as_mut_ptr().cast(), buf.len()) };
+            let r = unsafe { libc::read(fd, buf.as_mut_ptr().cast(), buf.len()) };
             if r > 0 {
                 let r = r as usize;
                 if self.ready_buf.len() + r <= READY_LINE_MAX {
