@@ -552,6 +552,12 @@ impl Model {
         &self.file_meta
     }
 
+    /// The LSTM weights as stored in the file (before any calibration is folded in): what the
+    /// network was trained as, for training on from it (`exo-train --init`).
+    pub fn file_lstm(&self) -> &LstmWeights {
+        &self.file_lstm
+    }
+
     /// The bytes of the model file.
     pub fn to_bytes(&self) -> Result<Vec<u8>, ModelProblem> {
         let json = serde_json::to_string(&self.file_meta)

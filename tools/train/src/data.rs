@@ -15,6 +15,7 @@ use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 
 use crate::config::{TrainConfig, ValMode};
+use crate::finetune::Init;
 use crate::robust::{self, Augment};
 use crate::trials::{Data, DataError, unit_to_newton};
 
@@ -312,7 +313,9 @@ pub struct Prepared {
 pub const VAL_BLOCK: usize = 200;
 
 impl Prepared {
-    pub fn new(data: &Data, parts: &Parts, cfg: &TrainConfig) -> Prepared {
+    /// Prepares the trials of `parts`. With `init` (a fine-tuning), the normalisation and the
+    /// reference load are the starting model's instead of fitted to the training trials.
+    pub fn new(data: &Data, parts: &Parts, cfg: &TrainConfig, init: Option<&Init>) -> Prepared {
         let (n, s, stride) = (cfg.n, cfg.s, cfg.stride);
         let (ni, no) = (data.n_inputs(), data.n_outputs());
         let unit = unit_to_newton(&data.force_unit).unwrap_or(1.0);
@@ -340,7 +343,9 @@ impl Prepared {
             rotations[i] = rots;
             loads[i] = robust::standing_load(data, t);
         }
-        let reference_load = if cfg.load_norm {
+        let reference_load = if let Some(init) = init {
+            init.reference_load
+        } else if cfg.load_norm {
             let l: Vec<f32> = parts.train.iter().filter_map(|&i| loads[i]).collect();
             (!l.is_empty()).then(|| l.iter().sum::<f32>() / l.len() as f32)
         } else {
@@ -400,7 +405,10 @@ impl Prepared {
             }
         }
         let fit: Vec<&[f32]> = parts.train.iter().map(|&i| xa[i].as_slice()).collect();
-        let (in_mean, in_std) = mean_std(&fit, ni);
+        let (in_mean, in_std) = match init {
+            Some(init) => (init.in_mean.clone(), init.in_std.clone()),
+            None => mean_std(&fit, ni),
+        };
         let ys: Vec<(usize, Vec<f32>)> = used
             .iter()
             .map(|&i| {
@@ -413,7 +421,10 @@ impl Prepared {
             .filter(|(i, _)| parts.train.contains(i))
             .map(|(_, y)| y.as_slice())
             .collect();
-        let (out_mean, out_std) = mean_std(&fit, no);
+        let (out_mean, out_std) = match init {
+            Some(init) => (init.out_mean.clone(), init.out_std.clone()),
+            None => mean_std(&fit, no),
+        };
         let mut yn = vec![Vec::new(); data.trials.len()];
         let mut wts = vec![Vec::new(); data.trials.len()];
         for (i, y) in ys {

@@ -17,6 +17,7 @@
 pub mod config;
 pub mod data;
 pub mod eval;
+pub mod finetune;
 pub mod net;
 pub mod progress;
 pub mod robust;
@@ -62,6 +63,20 @@ pub fn train_and_save(
     out: &Path,
     on_epoch: impl FnMut(&Epoch, bool),
 ) -> anyhow::Result<Outcome> {
+    train_from_and_save(data, split, cfg, None, gait, out, on_epoch)
+}
+
+/// [`train_and_save`] starting from `init`'s weights and scaling when given (a fine-tuning,
+/// [`finetune`]).
+pub fn train_from_and_save(
+    data: &Data,
+    split: &Split,
+    cfg: &TrainConfig,
+    init: Option<&finetune::Init>,
+    gait: &GaitConfig,
+    out: &Path,
+    on_epoch: impl FnMut(&Epoch, bool),
+) -> anyhow::Result<Outcome> {
     anyhow::ensure!(cfg.n >= 1, "--n must be at least 1");
     anyhow::ensure!(cfg.stride >= 1, "--stride must be at least 1");
     anyhow::ensure!(cfg.batch >= 1, "--batch must be at least 1");
@@ -93,7 +108,7 @@ pub fn train_and_save(
         parts.val_tail_of_train = false;
         notes.retain(|n| !n.starts_with("a single training trial"));
     }
-    let prep = Prepared::new(data, &parts, cfg);
+    let prep = Prepared::new(data, &parts, cfg, init);
     notes.extend(prep.notes.iter().cloned());
     tracing::info!(
         "split {split}: {} training windows from {} trials, {} validation windows from {} trials, test trials {}",
@@ -113,7 +128,7 @@ pub fn train_and_save(
             .join(", ")
     );
     anyhow::ensure!(!prep.train.is_empty(), "split {split}: no training windows");
-    let trained = train::train(&prep, cfg, on_epoch)?;
+    let trained = train::train(&prep, cfg, init, on_epoch)?;
     let (lstm, fc) = trained.net.export()?;
     let seen: Vec<usize> = parts.train.iter().chain(&parts.val).copied().collect();
     let labels = |v: &[usize]| {
@@ -138,6 +153,7 @@ pub fn train_and_save(
         "optimizer": "AdamW",
         "history": trained.history.iter().map(|e| serde_json::json!([e.epoch, e.train_mse, e.val_mse])).collect::<Vec<_>>(),
         "notes": &notes,
+        "init": init.map(|i| format!("{:016x}", i.model_id)),
     });
     let meta = ModelMeta {
         format: FORMAT_VERSION,

@@ -9,10 +9,11 @@ use clap::{Parser, ValueEnum};
 use exo_predict::gait::GaitConfig;
 use exo_train::config::{TrainConfig, ValMode};
 use exo_train::data::Split;
+use exo_train::finetune::Init;
 use exo_train::progress::Progress;
 use exo_train::robust::Augment;
 use exo_train::trials::Data;
-use exo_train::{Outcome, subject_out, train_and_save};
+use exo_train::{Outcome, subject_out, train_from_and_save};
 
 #[derive(Debug, Clone, Copy, PartialEq, ValueEnum)]
 enum ValKind {
@@ -28,6 +29,8 @@ enum SplitKind {
     Pooled,
     /// One model tested on --test-subjects, trained on all others.
     Loso,
+    /// One model trained on --train-trials, tested on --test-trials (`subject/trial` labels).
+    Trials,
 }
 
 /// Trains the paper's LSTM + FC plantar-force network (candle, CPU) and writes a model file
@@ -112,6 +115,19 @@ struct Args {
     /// Test subjects of --split loso, comma separated.
     #[arg(long, value_delimiter = ',')]
     test_subjects: Vec<String>,
+    /// Training trials of --split trials, `subject/trial`, comma separated.
+    #[arg(long, value_delimiter = ',')]
+    train_trials: Vec<String>,
+    /// Test trials of --split trials, `subject/trial`, comma separated.
+    #[arg(long, value_delimiter = ',')]
+    test_trials: Vec<String>,
+    /// Start from this model's weights, normalisation and reference load instead of a fresh
+    /// network (per-wearer fine-tuning of a pooled model). n, s, --hidden and --fc are the
+    /// model's; --no-align and --no-load-norm must match how it was trained. Its validation loss
+    /// before the first epoch counts as epoch 0 (with --epochs 0: the model itself, evaluated
+    /// on the test trials).
+    #[arg(long)]
+    init: Option<PathBuf>,
     /// Subjects to train with --split paper (default: all), comma separated.
     #[arg(long, value_delimiter = ',')]
     subject: Vec<String>,
@@ -141,6 +157,16 @@ fn main() -> anyhow::Result<()> {
         args.split == SplitKind::Paper || args.subject.is_empty(),
         "--subject is for --split paper"
     );
+    anyhow::ensure!(
+        args.split != SplitKind::Trials
+            || !(args.train_trials.is_empty() || args.test_trials.is_empty()),
+        "--split trials needs --train-trials and --test-trials (e.g. --train-trials s09/t01 --test-trials s09/t05,s09/t06)"
+    );
+    anyhow::ensure!(
+        args.split == SplitKind::Trials
+            || (args.train_trials.is_empty() && args.test_trials.is_empty()),
+        "--train-trials and --test-trials are for --split trials"
+    );
     // SAFETY: nothing else runs yet; candle reads this variable for its matmul thread count.
     unsafe { std::env::set_var("RAYON_NUM_THREADS", args.threads.to_string()) };
     exo_shared::logging::init();
@@ -168,7 +194,7 @@ fn main() -> anyhow::Result<()> {
         data.force_unit,
         t0.elapsed().as_secs_f64()
     );
-    let cfg = TrainConfig {
+    let mut cfg = TrainConfig {
         n: args.n,
         s: args.s,
         hidden: args.hidden,
@@ -200,7 +226,40 @@ fn main() -> anyhow::Result<()> {
             }
         },
     };
+    let init = match &args.init {
+        None => None,
+        Some(p) => {
+            let model = exo_predict::model::Model::load(p)?;
+            let m = model.file_meta();
+            cfg.n = m.n;
+            cfg.s = m.s;
+            cfg.hidden = model.lstm().hidden;
+            cfg.fc = model.fc()[..model.fc().len() - 1]
+                .iter()
+                .map(|d| d.outputs)
+                .collect();
+            let init = Init::from_model(&model, &cfg, &data)
+                .with_context(|| format!("--init {}", p.display()))?;
+            tracing::info!(
+                "starting from {} (id {:016x}): n = {}, s = {}, LSTM {} + FC {:?}",
+                p.display(),
+                init.model_id,
+                cfg.n,
+                cfg.s,
+                cfg.hidden,
+                cfg.fc
+            );
+            Some(init)
+        }
+    };
     let jobs: Vec<(Split, PathBuf)> = match args.split {
+        SplitKind::Trials => vec![(
+            Split::Trials {
+                train: args.train_trials.clone(),
+                test: args.test_trials.clone(),
+            },
+            args.out.clone(),
+        )],
         SplitKind::Pooled => vec![(Split::Pooled, args.out.clone())],
         SplitKind::Loso => vec![(Split::Loso(args.test_subjects.clone()), args.out.clone())],
         SplitKind::Paper => {
@@ -219,7 +278,7 @@ fn main() -> anyhow::Result<()> {
     let mut outcomes: Vec<Outcome> = Vec::new();
     for (split, out) in &jobs {
         let progress = Progress::epochs(&split.to_string(), cfg.epochs);
-        let o = train_and_save(&data, split, &cfg, &gait, out, |e, best| {
+        let o = train_from_and_save(&data, split, &cfg, init.as_ref(), &gait, out, |e, best| {
             progress.epoch(e, best)
         })
         .with_context(|| format!("training split {split}"))?;

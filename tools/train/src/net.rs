@@ -120,6 +120,45 @@ impl Net {
         Ok(())
     }
 
+    /// Sets every variable from weights in the model file's layout (the start of a fine-tuning);
+    /// the shapes must be this network's.
+    pub fn load_weights(&self, lstm: &LstmWeights, fc: &[Dense]) -> Result<()> {
+        let mut values: Vec<(String, &[f32])> = vec![
+            ("lstm.weight_ih_l0".into(), &lstm.w_ih),
+            ("lstm.weight_hh_l0".into(), &lstm.w_hh),
+            ("lstm.bias_ih_l0".into(), &lstm.b_ih),
+            ("lstm.bias_hh_l0".into(), &lstm.b_hh),
+        ];
+        for (j, d) in fc.iter().enumerate() {
+            values.push((format!("{}.weight", fc_name(j)), &d.weight));
+            values.push((format!("{}.bias", fc_name(j)), &d.bias));
+        }
+        let vars = self.vars_by_name();
+        if vars.len() != values.len() {
+            return Err(candle_core::Error::Msg(format!(
+                "{} weight tensors for a network of {}",
+                values.len(),
+                vars.len()
+            )));
+        }
+        for (name, v) in values {
+            let var = vars
+                .iter()
+                .find(|(n, _)| *n == name)
+                .map(|(_, v)| v)
+                .ok_or_else(|| candle_core::Error::Msg(format!("no variable {name:?}")))?;
+            if var.elem_count() != v.len() {
+                return Err(candle_core::Error::Msg(format!(
+                    "{name}: {} values for a tensor of {:?}",
+                    v.len(),
+                    var.shape()
+                )));
+            }
+            var.set(&Tensor::from_slice(v, var.shape(), &Device::Cpu)?)?;
+        }
+        Ok(())
+    }
+
     /// The variables, sorted by name.
     pub fn vars_by_name(&self) -> Vec<(String, Var)> {
         let data = self.varmap.data().lock().expect("varmap lock");

@@ -12,6 +12,7 @@ use serde::Serialize;
 
 use crate::config::TrainConfig;
 use crate::data::{Prepared, Window};
+use crate::finetune::Init;
 use crate::net::Net;
 
 /// Loss per epoch.
@@ -54,14 +55,24 @@ pub fn mse(net: &Net, prep: &Prepared, windows: &[Window]) -> candle_core::Resul
     })
 }
 
-/// Trains a fresh network on `prep.train`, validating on `prep.val`.
+/// Trains a network on `prep.train`, validating on `prep.val`: a fresh one, or one that starts
+/// from `init`'s weights (then its validation loss before the first epoch is epoch 0, the one
+/// to beat: a fine-tuning that never improves returns the weights it started from).
 pub fn train(
     prep: &Prepared,
     cfg: &TrainConfig,
+    init: Option<&Init>,
     mut on_epoch: impl FnMut(&Epoch, bool),
 ) -> anyhow::Result<Trained> {
     let t0 = Instant::now();
     let net = Net::new(prep.inputs, cfg.hidden, &cfg.fc, prep.outputs, cfg.seed)?;
+    let mut best = (0usize, f64::INFINITY);
+    if let Some(init) = init {
+        net.load_weights(&init.lstm, &init.fc)?;
+        if !prep.val.is_empty() {
+            best.1 = mse(&net, prep, &prep.val)?;
+        }
+    }
     let params = ParamsAdamW {
         lr: cfg.lr,
         weight_decay: cfg.weight_decay,
@@ -71,7 +82,6 @@ pub fn train(
     let mut order: Vec<Window> = prep.train.clone();
     let (mut x, mut y, mut w) = (Vec::new(), Vec::new(), Vec::new());
     let mut history = Vec::new();
-    let mut best = (0usize, f64::INFINITY);
     let mut snapshot = net.snapshot()?;
     let mut waited = 0;
     let mut stopped_early = false;
