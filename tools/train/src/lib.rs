@@ -21,6 +21,7 @@ pub mod finetune;
 pub mod net;
 pub mod progress;
 pub mod robust;
+pub mod session;
 pub mod train;
 pub mod trials;
 

@@ -29,21 +29,18 @@ pub const STILL_GYR: f32 = 0.3;
 /// Per-site rotations of one trial and a note when a site could not be calibrated (it keeps
 /// the identity: its raw axes).
 pub fn calibrate(data: &Data, t: &TrialData) -> (Vec<Rotation>, Option<String>) {
-    let ni = data.n_inputs();
-    let mut rots = Vec::with_capacity(data.sites.len());
     let mut notes = Vec::new();
-    for (k, site) in data.sites.iter().enumerate() {
-        let frames =
-            t.x.chunks_exact(ni)
-                .map(|row| &row[k * IMU_CHANNELS..(k + 1) * IMU_CHANNELS]);
-        match align::estimate(frames, &AlignConfig::default()) {
-            Ok(e) => rots.push(e.rotation),
+    let rots = estimate_rows(&t.x, data.sites.len())
+        .into_iter()
+        .zip(&data.sites)
+        .map(|(e, site)| match e {
+            Ok(e) => e.rotation,
             Err(e) => {
                 notes.push(format!("{site}: {e}"));
-                rots.push(align::IDENTITY);
+                align::IDENTITY
             }
-        }
-    }
+        })
+        .collect();
     let note = (!notes.is_empty()).then(|| {
         format!(
             "{}: IMU calibration kept the raw axes for {}",
@@ -54,22 +51,41 @@ pub fn calibrate(data: &Data, t: &TrialData) -> (Vec<Rotation>, Option<String>) 
     (rots, note)
 }
 
+/// The calibration estimate of each of `sites` IMU sites from input rows `x`
+/// (`[frames][6 * sites]`).
+pub fn estimate_rows(x: &[f32], sites: usize) -> Vec<Result<align::Estimate, align::AlignError>> {
+    let ni = sites * IMU_CHANNELS;
+    (0..sites)
+        .map(|k| {
+            let frames = x
+                .chunks_exact(ni)
+                .map(|row| &row[k * IMU_CHANNELS..(k + 1) * IMU_CHANNELS]);
+            align::estimate(frames, &AlignConfig::default())
+        })
+        .collect()
+}
+
 /// The trial's quiet-standing load: the median over the still frames (every site's
 /// `|gyr| < 0.3 rad/s`) of the sum of its force cells, in the dataset's unit. Without still
 /// frames, the median over the frames carrying at least half the peak total. `None` when the
 /// trial carries no force.
 pub fn standing_load(data: &Data, t: &TrialData) -> Option<f32> {
-    let (ni, no) = (data.n_inputs(), data.n_outputs());
+    let no = data.n_outputs();
     let total: Vec<f32> = t.y.chunks_exact(no).map(|r| r.iter().sum()).collect();
-    let still: Vec<f32> =
-        t.x.chunks_exact(ni)
-            .zip(&total)
-            .filter(|(row, _)| {
-                row.chunks_exact(IMU_CHANNELS)
-                    .all(|s| (s[3] * s[3] + s[4] * s[4] + s[5] * s[5]).sqrt() < STILL_GYR)
-            })
-            .map(|(_, &v)| v)
-            .collect();
+    quiet_standing_load(&t.x, data.n_inputs(), &total)
+}
+
+/// [`standing_load`] from input rows `x` (`[frames][ni]`) and the force total of each frame.
+pub fn quiet_standing_load(x: &[f32], ni: usize, total: &[f32]) -> Option<f32> {
+    let still: Vec<f32> = x
+        .chunks_exact(ni)
+        .zip(total)
+        .filter(|(row, _)| {
+            row.chunks_exact(IMU_CHANNELS)
+                .all(|s| (s[3] * s[3] + s[4] * s[4] + s[5] * s[5]).sqrt() < STILL_GYR)
+        })
+        .map(|(_, &v)| v)
+        .collect();
     let peak = total.iter().copied().fold(0.0f32, f32::max);
     let pick = if still.len() >= 50 {
         still
