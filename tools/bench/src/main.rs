@@ -65,6 +65,10 @@ struct Args {
     /// Chain: only the baseline configuration (no real-time knobs).
     #[arg(long)]
     baseline_only: bool,
+    /// Table 1: also time PyTorch on the same network in this run
+    /// (tools/bench/pytorch_baseline.py; needs python3 with torch and numpy).
+    #[arg(long)]
+    pytorch: bool,
     /// Model file for exo-predict (default: its bundled model; a random model of the paper's
     /// shape if it has none).
     #[arg(long, value_name = "FILE")]
@@ -315,7 +319,15 @@ fn measure(
     if parts.contains(&Part::Table1) {
         eprintln!("exo-bench: Table 1 (n = 1, 10, 20, 30, 40)");
         report.table1 = table1::run(&sz.table1)?;
-        report.table1_kernels = Some(table1::run_kernels(&sz.table1)?);
+        let mut kernels = table1::run_kernels(&sz.table1)?;
+        if args.pytorch {
+            eprintln!(
+                "exo-bench: PyTorch on the same network ({})",
+                table1::PYTORCH_SCRIPT
+            );
+            kernels.pytorch = Some(table1::pytorch_baseline()?);
+        }
+        report.table1_kernels = Some(kernels);
     }
     if parts.contains(&Part::Hop) {
         let machine0 = sys::CpuTimes::now().ok();

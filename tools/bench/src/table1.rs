@@ -172,6 +172,51 @@ pub struct KernelTable {
     /// What `Predictor::new` picks here.
     pub default_kernel: Option<Kernel>,
     pub default_schedule: Option<Schedule>,
+    /// PyTorch's time for the same network in the same run (`--pytorch`).
+    pub pytorch: Option<PytorchBaseline>,
+}
+
+/// What `tools/bench/pytorch_baseline.py` measured: PyTorch's nn.LSTM + nn.Linear at batch 1
+/// on the bundled model, and its outputs against the kernels' PyTorch fixture.
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
+pub struct PytorchBaseline {
+    pub torch: String,
+    pub n: usize,
+    pub median_us_1_thread: f64,
+    pub median_us_all_threads: f64,
+    pub threads: usize,
+    /// Largest |PyTorch − fixture| over the fixture's windows, N (`None`: another model).
+    pub max_abs_diff_from_fixture_n: Option<f64>,
+}
+
+/// PyTorch must stay this many times slower than the fastest kernel at n = 20.
+pub const TARGET_PYTORCH_RATIO: f64 = 50.0;
+
+/// The baseline script, in the source tree this binary was built from.
+pub const PYTORCH_SCRIPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/pytorch_baseline.py");
+
+/// Runs `python3 tools/bench/pytorch_baseline.py --json --n 20` (needs torch and numpy).
+pub fn pytorch_baseline() -> Result<PytorchBaseline, BenchError> {
+    let what = format!("--pytorch: python3 {PYTORCH_SCRIPT}");
+    let out = std::process::Command::new("python3")
+        .args([PYTORCH_SCRIPT, "--json", "--n", "20"])
+        .output()
+        .map_err(BenchError::io(what.clone()))?;
+    if !out.status.success() {
+        return Err(BenchError::Failed {
+            what,
+            detail: format!(
+                "{} (it needs Python 3 with torch and numpy: pip install torch numpy): {}",
+                out.status,
+                String::from_utf8_lossy(&out.stderr).trim()
+            ),
+        });
+    }
+    let text = String::from_utf8_lossy(&out.stdout);
+    serde_json::from_str(text.trim()).map_err(|e| BenchError::Failed {
+        what,
+        detail: format!("its output {:?} is not the expected JSON: {e}", text.trim()),
+    })
 }
 
 /// FLOPs of one per-frame prediction (push_frame + predict) of the paper's network at n.
@@ -405,6 +450,26 @@ impl KernelTable {
                 verdict(b.speedup_vs_scalar >= TARGET_SPEEDUP),
                 b.speedup_vs_scalar
             );
+            if let Some(p) = &self.pytorch {
+                let ratio = p.median_us_1_thread / b.per_frame_us;
+                let _ = writeln!(
+                    o,
+                    "  {} PyTorch {} (batch 1, n = {}, same run) ≥ {TARGET_PYTORCH_RATIO}× slower: {:.1} µs on 1 thread ({:.1} µs on {}) = {ratio:.0}× the {} kernel",
+                    verdict(ratio >= TARGET_PYTORCH_RATIO),
+                    p.torch,
+                    p.n,
+                    p.median_us_1_thread,
+                    p.median_us_all_threads,
+                    p.threads,
+                    b.kernel
+                );
+                if let Some(d) = p.max_abs_diff_from_fixture_n {
+                    let _ = writeln!(
+                        o,
+                        "  PyTorch's outputs against the kernels' fixture (pytorch_reference.json): largest difference {d:.1e} N"
+                    );
+                }
+            }
         }
         o
     }
@@ -460,5 +525,38 @@ mod tests {
             ..Default::default()
         };
         assert!(t.render().contains("n = 20"));
+    }
+
+    #[test]
+    fn the_pytorch_line_gives_the_ratio_to_the_fastest_kernel() {
+        let row = |kernel, us| KernelRow {
+            n: 20,
+            kernel,
+            schedule: Schedule::DEFAULT,
+            per_frame_us: us,
+            predict_us: us,
+            whole_window_us: us,
+            speedup_vs_scalar: 1.0,
+        };
+        let mut t = KernelTable {
+            rows: vec![row(Kernel::Scalar, 8.0)],
+            pytorch: Some(PytorchBaseline {
+                torch: "2.9".into(),
+                n: 20,
+                median_us_1_thread: 300.0,
+                median_us_all_threads: 350.0,
+                threads: 2,
+                max_abs_diff_from_fixture_n: Some(2e-5),
+            }),
+            ..Default::default()
+        };
+        let text = t.render();
+        assert!(
+            text.contains("MISS PyTorch 2.9") && text.contains("= 38×"),
+            "{text}"
+        );
+        assert!(text.contains("2.0e-5 N"), "{text}");
+        t.rows[0].per_frame_us = 3.0;
+        assert!(t.render().contains("PASS PyTorch 2.9"), "{}", t.render());
     }
 }
