@@ -426,6 +426,12 @@ fn summary(
     );
     let _ = writeln!(
         w,
+        "gait            stride time CV {} over {} strides while walking (measured; mistimed assists make it irregular)",
+        opt(timing.stride_cv_percent, "%", 1),
+        timing.strides
+    );
+    let _ = writeln!(
+        w,
         "latency (ms)    {:<28} {:>8} {:>8} {:>8} {:>8}",
         "hop", "p50", "p99", "max", "count"
     );

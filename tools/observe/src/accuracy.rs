@@ -73,6 +73,43 @@ pub struct TimingReport {
     pub motor_signed_s: Option<f64>,
     pub motor_abs_s: Option<f64>,
     pub motor_matched: usize,
+    /// How regularly the wearer walked (measured force): the coefficient of variation of the
+    /// stride times while walking (consecutive measured swing onsets of a foot, neither the
+    /// first of a bout, at most [`MAX_STRIDE_S`] apart), %, and how many strides. A mistimed
+    /// assist disturbs the (simulated) wearer's strides: this is where it shows.
+    pub stride_cv_percent: Option<f64>,
+    pub strides: usize,
+}
+
+/// Longest interval between two swing onsets of a foot that counts as one stride, s.
+pub const MAX_STRIDE_S: f64 = 2.0;
+
+/// Stride times of consecutive walking onsets per foot, s.
+fn stride_times(reference: &[(usize, u64, bool)]) -> Vec<f64> {
+    let mut out = Vec::new();
+    for foot in 0..FEET {
+        let mut last: Option<u64> = None;
+        for &(f, t, is_start) in reference.iter().filter(|r| r.0 == foot) {
+            debug_assert_eq!(f, foot);
+            if let (Some(l), false) = (last, is_start) {
+                let d = t.saturating_sub(l) as f64 * 1e-9;
+                if d <= MAX_STRIDE_S {
+                    out.push(d);
+                }
+            }
+            last = Some(t);
+        }
+    }
+    out
+}
+
+fn cv_percent(v: &[f64]) -> Option<f64> {
+    if v.len() < 2 {
+        return None;
+    }
+    let m = mean(v)?;
+    let var = v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / (v.len() - 1) as f64;
+    (m > 0.0).then(|| 100.0 * var.sqrt() / m)
 }
 
 fn mean(v: &[f64]) -> Option<f64> {
@@ -218,6 +255,7 @@ impl Accuracy {
                 motor_abs.push(d.unsigned_abs() as f64 * 1e-9);
             }
         }
+        let strides = stride_times(&self.reference);
         TimingReport {
             reference_walking: self.reference.iter().filter(|r| !r.2).count(),
             reference_start: self.reference.iter().filter(|r| r.2).count(),
@@ -228,6 +266,8 @@ impl Accuracy {
             motor_signed_s: mean(&motor_signed),
             motor_abs_s: mean(&motor_abs),
             motor_matched: motor_abs.len(),
+            stride_cv_percent: cv_percent(&strides),
+            strides: strides.len(),
         }
     }
 }
@@ -265,6 +305,28 @@ mod tests {
         assert_eq!(r.scored, 1);
         assert_eq!(r.mae_n, Some(10.0));
         assert_eq!(a.latest_toe[0], (100.0, Some(110.0)));
+    }
+
+    #[test]
+    fn stride_regularity_counts_walking_strides_only() {
+        let s = 1_000_000_000u64;
+        // left: a start at 0 s, strides of 1.0 and 1.2 s, a pause (3 s), a new start
+        // right: strides of 1.1 s twice
+        let reference = vec![
+            (0, 0, true),
+            (0, s, false),
+            (0, s + 1_200 * MS, false),
+            (0, 5 * s, true),
+            (1, 500 * MS, false),
+            (1, 1_600 * MS, false),
+            (1, 2_700 * MS, false),
+        ];
+        let t = stride_times(&reference);
+        assert_eq!(t.len(), 4, "{t:?}");
+        let cv = cv_percent(&t).unwrap();
+        // mean 1.1 s, sample sd of [1.0, 1.2, 1.1, 1.1] = 0.0816
+        assert!((cv - 7.42).abs() < 0.01, "{cv}");
+        assert_eq!(cv_percent(&[1.0]), None);
     }
 
     #[test]
