@@ -110,7 +110,9 @@ pub fn write_all(
     files.push("metrics.json".into());
     report.files = files.clone();
     let mut f2 = Vec::new();
-    write(dir, "results.md", &markdown(report), &mut f2)?;
+    let mut md = markdown(report);
+    md.push_str(&more_results(dir));
+    write(dir, "results.md", &md, &mut f2)?;
     let json = serde_json::to_string_pretty(&*report).map_err(|e| EvalError::Io {
         path: dir.join("metrics.json"),
         error: std::io::Error::other(e),
@@ -492,6 +494,45 @@ fn curve_table(md: &mut String, points: &[SweepPoint], n_curve: bool) {
             p.train_secs
         );
     }
+}
+
+/// The pages beside `results.md` that say more, with what each one holds: those of them that
+/// exist in `dir` (the repository's `docs/results/` has them all), as a last section.
+pub const MORE_RESULTS: [(&str, &str); 5] = [
+    (
+        "crossval.md",
+        "k-fold over trials and over subjects with the project's training defaults, beside the paper and real people; per-wearer fine-tuning",
+    ),
+    (
+        "experiment2.md",
+        "experiment 2: the switch timing (Fig. 12) and the force error while assisting",
+    ),
+    (
+        "robustness.md",
+        "what each robustness measure of the training buys (ablation)",
+    ),
+    ("moticon.md", "real walking: the Moticon recordings"),
+    (
+        "simulator.md",
+        "what the simulated subject is and is not, and how it was calibrated",
+    ),
+];
+
+/// The "More results" section for the pages of [`MORE_RESULTS`] present in `dir` (empty when
+/// none is).
+pub fn more_results(dir: &Path) -> String {
+    let present: Vec<_> = MORE_RESULTS
+        .iter()
+        .filter(|(f, _)| dir.join(f).is_file())
+        .collect();
+    if present.is_empty() {
+        return String::new();
+    }
+    let mut md = String::from("\n## More results\n\n");
+    for (f, what) in present {
+        let _ = writeln!(md, "- [{f}]({f}): {what}");
+    }
+    md
 }
 
 /// `results.md`, section by section.
@@ -1004,5 +1045,30 @@ fn md_settings(md: &mut String, r: &Report) {
         for n in &r.notes {
             let _ = writeln!(md, "- {n}");
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn more_results_lists_the_pages_that_exist() {
+        let dir = std::env::temp_dir().join(format!("exo-eval-more-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        assert_eq!(more_results(&dir), "");
+        std::fs::write(dir.join("crossval.md"), "x").unwrap();
+        std::fs::write(dir.join("moticon.md"), "x").unwrap();
+        let md = more_results(&dir);
+        std::fs::remove_dir_all(&dir).unwrap();
+        assert!(
+            md.starts_with("\n## More results\n\n- [crossval.md](crossval.md): k-fold"),
+            "{md}"
+        );
+        assert!(
+            md.contains("- [moticon.md](moticon.md): real walking"),
+            "{md}"
+        );
+        assert!(!md.contains("experiment2.md"), "{md}");
     }
 }
