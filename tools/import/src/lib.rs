@@ -58,6 +58,20 @@ pub fn import_moticon(
     names: &[String],
     overwrite: bool,
 ) -> Result<Vec<Imported>, ImportError> {
+    import_moticon_split(files, out, subject, names, overwrite, false)
+}
+
+/// [`import_moticon`]; with `split_at_gaps`, an export with gaps of one insole longer than
+/// 0.1 s becomes one trial per piece between them (`<trial>_1`, `<trial>_2`, … when there are
+/// several; pieces under 1 s are left out and named in the notes) instead of being refused.
+pub fn import_moticon_split(
+    files: &[PathBuf],
+    out: &Path,
+    subject: &str,
+    names: &[String],
+    overwrite: bool,
+    split_at_gaps: bool,
+) -> Result<Vec<Imported>, ImportError> {
     check_name("subject", subject, out)?;
     if !names.is_empty() && names.len() != files.len() {
         return Err(ImportError::Refused {
@@ -70,33 +84,59 @@ pub fn import_moticon(
         });
     }
     let mut done: Vec<Imported> = Vec::new();
+    let mut dropped_notes: Vec<(String, String)> = Vec::new();
     for (i, file) in files.iter().enumerate() {
-        let recording = moticon::read(file)?;
-        let name = names
+        let pieces = if split_at_gaps {
+            moticon::read_split(file)?
+        } else {
+            moticon::Pieces {
+                recordings: vec![moticon::read(file)?],
+                dropped: Vec::new(),
+            }
+        };
+        let several = pieces.recordings.len() > 1;
+        let base = names
             .get(i)
             .cloned()
-            .unwrap_or_else(|| recording.trial.name.clone());
-        check_name("trial", &name, file)?;
-        let written = out.join(subject).join(format!("{name}.csv"));
-        if done.iter().any(|d| d.written == written) {
-            return Err(ImportError::Refused {
-                path: file.clone(),
-                detail: format!("a second trial named {name:?}: give distinct --trial-names"),
+            .unwrap_or_else(|| pieces.recordings[0].trial.name.clone());
+        check_name("trial", &base, file)?;
+        if !pieces.dropped.is_empty() {
+            let lines: Vec<String> = pieces
+                .dropped
+                .iter()
+                .map(|(a, b)| format!("lines {a}-{b}"))
+                .collect();
+            dropped_notes.push((
+                format!("moticon_{base}_left_out"),
+                format!("pieces under 1 s between gaps: {}", lines.join(", ")),
+            ));
+        }
+        for (k, mut recording) in pieces.recordings.into_iter().enumerate() {
+            let name = if several {
+                format!("{base}_{}", k + 1)
+            } else {
+                base.clone()
+            };
+            let written = out.join(subject).join(format!("{name}.csv"));
+            if done.iter().any(|d| d.written == written) {
+                return Err(ImportError::Refused {
+                    path: file.clone(),
+                    detail: format!("a second trial named {name:?}: give distinct --trial-names"),
+                });
+            }
+            if written.exists() && !overwrite {
+                return Err(ImportError::Refused {
+                    path: written,
+                    detail: "exists: not replaced (--overwrite replaces it)".into(),
+                });
+            }
+            recording.trial.name = name;
+            done.push(Imported {
+                source: file.clone(),
+                written,
+                recording,
             });
         }
-        if written.exists() && !overwrite {
-            return Err(ImportError::Refused {
-                path: written,
-                detail: "exists: not replaced (--overwrite replaces it)".into(),
-            });
-        }
-        let mut recording = recording;
-        recording.trial.name = name;
-        done.push(Imported {
-            source: file.clone(),
-            written,
-            recording,
-        });
     }
     let mut meta = read_meta(out)?;
     if meta.description.is_empty() {
@@ -127,6 +167,7 @@ pub fn import_moticon(
             d.recording.note(&source),
         );
     }
+    entry.notes.extend(dropped_notes);
     for d in &done {
         write_trial(&d.written, &d.recording.trial)?;
     }

@@ -38,6 +38,11 @@ struct MoticonArgs {
     /// Replace trial files that exist.
     #[arg(long)]
     overwrite: bool,
+    /// Split an export at gaps of one insole longer than 0.1 s (a lost radio link) into one
+    /// trial per piece (<trial>_1, <trial>_2, …; pieces under 1 s left out and noted) instead
+    /// of refusing it.
+    #[arg(long)]
+    split_at_gaps: bool,
     /// The exports.
     #[arg(required = true)]
     files: Vec<PathBuf>,
@@ -48,12 +53,13 @@ fn main() -> anyhow::Result<()> {
     let Cli { command } = Cli::parse();
     match command {
         Command::Moticon(a) => {
-            let done = exo_import::import_moticon(
+            let done = exo_import::import_moticon_split(
                 &a.files,
                 &a.out,
                 &a.subject,
                 &a.trial_names,
                 a.overwrite,
+                a.split_at_gaps,
             )
             .with_context(|| format!("importing into {}", a.out.display()))?;
             for d in &done {

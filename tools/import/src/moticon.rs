@@ -122,6 +122,8 @@ pub struct Recording {
     pub trimmed_rows: usize,
     /// The export's own step events (empty without a `steps` channel).
     pub steps: Vec<StepEvent>,
+    /// First and last line of the export this trial was made from.
+    pub lines: (usize, usize),
 }
 
 impl Recording {
@@ -146,6 +148,7 @@ impl Recording {
             self.filled[0], self.filled[1]
         ));
         parts.push(format!("trimmed rows={}", self.trimmed_rows));
+        parts.push(format!("lines {}-{}", self.lines.0, self.lines.1));
         if !self.steps.is_empty() {
             let toe_offs = self.steps.iter().filter(|s| s.toe_off).count();
             parts.push(format!(
@@ -284,6 +287,15 @@ fn text(bytes: &[u8]) -> String {
     }
 }
 
+/// Reads one export and converts it piece by piece ([`parse_split`]).
+pub fn read_split(path: &Path) -> Result<Pieces, MoticonError> {
+    let bytes = std::fs::read(path).map_err(|source| MoticonError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    parse_split(path, &bytes)
+}
+
 /// Reads and converts one export.
 pub fn read(path: &Path) -> Result<Recording, MoticonError> {
     let bytes = std::fs::read(path).map_err(|source| MoticonError::Io {
@@ -301,8 +313,79 @@ struct Row {
     steps: [Option<u8>; FEET],
 }
 
-/// Converts the bytes of an export; `path` names it in errors.
+/// Converts the bytes of an export; `path` names it in errors. A gap of one insole longer than
+/// [`MAX_GAP_FRAMES`] is an error ([`parse_split`] splits there instead).
 pub fn parse(path: &Path, bytes: &[u8]) -> Result<Recording, MoticonError> {
+    let (header, rows) = read_rows(path, bytes)?;
+    assemble(path, header, rows)
+}
+
+/// Shortest piece [`parse_split`] keeps, frames (1 s).
+pub const MIN_PIECE_FRAMES: usize = 100;
+
+/// One export as the pieces between its long gaps: what [`parse_split`] returns.
+#[derive(Debug, Clone)]
+pub struct Pieces {
+    /// In time order, each with its own `t` from 0.
+    pub recordings: Vec<Recording>,
+    /// Pieces shorter than [`MIN_PIECE_FRAMES`] left out, by their first and last line.
+    pub dropped: Vec<(usize, usize)>,
+}
+
+/// Like [`parse`], but a recording with gaps longer than [`MAX_GAP_FRAMES`] (a lost radio link)
+/// is split there into pieces instead of refused; pieces shorter than [`MIN_PIECE_FRAMES`] are
+/// left out and listed. Rows are split between two rows with both insoles that are more than
+/// the longest interpolated gap apart.
+pub fn parse_split(path: &Path, bytes: &[u8]) -> Result<Pieces, MoticonError> {
+    let (header, rows) = read_rows(path, bytes)?;
+    let good: Vec<usize> = (0..rows.len())
+        .filter(|&i| rows[i].sides.iter().all(Option::is_some))
+        .collect();
+    let limit = (MAX_GAP_FRAMES + 1) as f64 * 0.01 + 0.003;
+    let mut cuts = Vec::new(); // (first row, last row) of each piece
+    let mut start = good.first().copied();
+    for w in good.windows(2) {
+        if rows[w[1]].t - rows[w[0]].t > limit {
+            if let Some(s) = start {
+                cuts.push((s, w[0]));
+            }
+            start = Some(w[1]);
+        }
+    }
+    if let (Some(s), Some(&e)) = (start, good.last()) {
+        cuts.push((s, e));
+    }
+    if cuts.is_empty() {
+        // no row with both insoles: the error of an unsplit parse
+        return assemble(path, header, rows).map(|r| Pieces {
+            recordings: vec![r],
+            dropped: Vec::new(),
+        });
+    }
+    let mut rows: Vec<Option<Row>> = rows.into_iter().map(Some).collect();
+    let mut out = Pieces {
+        recordings: Vec::new(),
+        dropped: Vec::new(),
+    };
+    let pieces = cuts.len();
+    for (s, e) in cuts {
+        let lines = (
+            rows[s].as_ref().map_or(0, |r| r.line),
+            rows[e].as_ref().map_or(0, |r| r.line),
+        );
+        let part: Vec<Row> = rows[s..=e].iter_mut().filter_map(Option::take).collect();
+        let span = part.last().map_or(0.0, |r| r.t) - part.first().map_or(0.0, |r| r.t);
+        if pieces > 1 && span < (MIN_PIECE_FRAMES - 1) as f64 * 0.01 {
+            out.dropped.push(lines);
+            continue;
+        }
+        out.recordings.push(assemble(path, header.clone(), part)?);
+    }
+    Ok(out)
+}
+
+/// The header and the rows of an export, checked.
+fn read_rows(path: &Path, bytes: &[u8]) -> Result<(Header, Vec<Row>), MoticonError> {
     let p = || path.to_path_buf();
     let mut header = Header::default();
     let mut columns: Option<Vec<(String, Option<Col>)>> = None;
@@ -378,7 +461,7 @@ pub fn parse(path: &Path, bytes: &[u8]) -> Result<Recording, MoticonError> {
             detail: "no `# time<TAB>…` line naming the columns: not an OpenGo text export".into(),
         });
     }
-    assemble(path, header, rows)
+    Ok((header, rows))
 }
 
 fn check_columns(
@@ -604,7 +687,8 @@ fn assemble(path: &Path, header: Header, rows: Vec<Row>) -> Result<Recording, Mo
                     path: path.to_path_buf(),
                     detail: format!(
                         "lines {} to {}: the {} insole has no data for {:.2} s (at most {:.2} s \
-                         is interpolated): split the recording there",
+                         is interpolated): split the recording there (exo-import moticon \
+                         --split-at-gaps does)",
                         line_of[a],
                         line_of[b],
                         side::NAMES[f],
@@ -652,12 +736,14 @@ fn assemble(path: &Path, header: Header, rows: Vec<Row>) -> Result<Recording, Mo
         trial.imu.push(imu);
         trial.force.push(force);
     }
+    let lines = (kept[0].line, kept[kept.len() - 1].line);
     Ok(Recording {
         header,
         trial,
         filled,
         trimmed_rows,
         steps,
+        lines,
     })
 }
 

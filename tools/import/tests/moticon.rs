@@ -463,3 +463,83 @@ fn the_command_writes_a_dataset_that_reads_back_and_keeps_what_exists() {
     let o = exo_import(&["moticon", "--help"]);
     assert!(o.status.success() && String::from_utf8_lossy(&o.stdout).contains("--subject"));
 }
+
+/// Blanks one insole's fields on `count` rows from data row `from`.
+fn blank(lines: &mut [String], first: usize, from: usize, count: usize, side: &str) {
+    let header = lines[first - 1].trim_start_matches("# ").to_string();
+    let names: Vec<String> = header.split('\t').map(str::to_string).collect();
+    for line in lines.iter_mut().skip(first + from).take(count) {
+        let mut f: Vec<String> = line.split('\t').map(str::to_string).collect();
+        for (k, n) in names.iter().enumerate() {
+            if n.starts_with(&format!("{side} ")) && k < f.len() {
+                f[k].clear();
+            }
+        }
+        *line = f.join("\t");
+    }
+}
+
+#[test]
+fn split_at_gaps_makes_one_trial_per_piece_and_names_what_it_leaves_out() {
+    let (mut l, first) = lines("230927_102231.txt");
+    let whole = parse_lines(&l).unwrap();
+    // a 0.3 s dropout of the left insole at data row 400, and one of 0.2 s 50 rows before the end
+    blank(&mut l, first, 400, 30, "left");
+    let rows = l.len() - first;
+    blank(&mut l, first, rows - 70, 20, "right");
+    assert!(parse_lines(&l).is_err(), "without splitting: refused");
+    let p = moticon::parse_split(Path::new("gaps.txt"), l.join("\n").as_bytes()).unwrap();
+    assert_eq!(p.recordings.len(), 2, "{:?}", p.dropped);
+    assert_eq!(p.dropped.len(), 1, "the last 0.5 s piece is under 1 s");
+    let (a, b) = (&p.recordings[0], &p.recordings[1]);
+    // the pieces are the rows before and after the first gap, each from t = 0
+    assert!(
+        a.lines.1 < first + 401 && b.lines.0 > first + 430,
+        "{:?} {:?}",
+        a.lines,
+        b.lines
+    );
+    assert_eq!(b.trial.t[0], 0.0);
+    assert!(b.lines.1 < p.dropped[0].0, "{:?} {:?}", b.lines, p.dropped);
+    let kept = a.trial.len() + b.trial.len();
+    // left out: the 0.3 s gap, and the 0.2 s gap with the 0.5 s after it
+    assert!(
+        (whole.trial.len() - 110..=whole.trial.len() - 90).contains(&kept),
+        "{kept}"
+    );
+    // a piece's rows are the original's: the first frame of the first piece is unchanged
+    assert_eq!(a.trial.imu[0], whole.trial.imu[0]);
+    assert_eq!(a.trial.force[5], whole.trial.force[5]);
+
+    // the command
+    let dir = exo_testkit::temp_dir("import-split");
+    let src = dir.path().join("gappy.txt");
+    std::fs::write(&src, l.join("\n")).unwrap();
+    let out = dir.path().join("data");
+    let args = |extra: &[&str]| {
+        let mut v = vec![
+            "moticon",
+            "--out",
+            out.to_str().unwrap(),
+            "--subject",
+            "p01",
+        ];
+        v.extend_from_slice(extra);
+        v.push(src.to_str().unwrap());
+        exo_import(&v)
+    };
+    let o = args(&[]);
+    assert!(!o.status.success());
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(stderr.contains("--split-at-gaps"), "{stderr}");
+    let o = args(&["--split-at-gaps"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(out.join("p01/gappy_1.csv").is_file() && out.join("p01/gappy_2.csv").is_file());
+    let meta = exo_shared::dataset::read_meta(&out).unwrap();
+    let notes = &meta.subjects["p01"].notes;
+    assert!(
+        notes["moticon_gappy_left_out"].contains("pieces under 1 s"),
+        "{notes:?}"
+    );
+    assert!(notes["moticon_gappy_2"].contains("lines "), "{notes:?}");
+}
