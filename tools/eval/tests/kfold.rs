@@ -5,59 +5,10 @@
 
 mod common;
 
-use common::{exo_eval, ok};
+use common::{TINY, exo_eval, kfold, ok, strings};
 
 use std::collections::BTreeSet;
 use std::path::Path;
-
-fn json(p: &Path) -> serde_json::Value {
-    let text = std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
-    serde_json::from_str(&text).unwrap()
-}
-
-fn strings(v: &serde_json::Value) -> Vec<String> {
-    v.as_array()
-        .unwrap()
-        .iter()
-        .map(|s| s.as_str().unwrap().to_string())
-        .collect()
-}
-
-const TINY: &[&str] = &[
-    "--epochs", "1", "--stride", "10", "--hidden", "8", "--jobs", "2",
-];
-
-fn kfold(
-    data: &Path,
-    out: &Path,
-    over: &str,
-    folds: &str,
-    keep: Option<&Path>,
-) -> serde_json::Value {
-    let mut args = vec![
-        "kfold",
-        "--data",
-        data.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--over",
-        over,
-        "--folds",
-        folds,
-    ];
-    args.extend_from_slice(TINY);
-    if let Some(k) = keep {
-        args.extend_from_slice(&["--keep-models", k.to_str().unwrap()]);
-    }
-    let o = exo_eval(&args);
-    ok(&o);
-    let stdout = String::from_utf8_lossy(&o.stdout);
-    assert!(
-        stdout.contains(&format!("folds over {over}: MAE")),
-        "{stdout}"
-    );
-    json(&out.join(format!("kfold-{over}.json")))
-}
 
 /// Each trial tested once, never by a model that trained on it; returns the folds.
 fn check_folds(r: &serde_json::Value, all_trials: &[&str]) -> Vec<serde_json::Value> {

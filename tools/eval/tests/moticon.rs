@@ -7,7 +7,7 @@
 
 mod common;
 
-use common::{exo_eval, ok};
+use common::{exo_eval, kfold, ok};
 
 use std::path::{Path, PathBuf};
 
@@ -38,29 +38,7 @@ fn moticon_exports_import_train_predict_and_evaluate() {
 
     let out = dir.join("out");
     let models = dir.join("models");
-    ok(&exo_eval(&[
-        "kfold",
-        "--data",
-        data.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--over",
-        "trials",
-        "--folds",
-        "3",
-        "--epochs",
-        "2",
-        "--stride",
-        "10",
-        "--hidden",
-        "8",
-        "--jobs",
-        "2",
-        "--keep-models",
-        models.to_str().unwrap(),
-    ]));
-    let text = std::fs::read_to_string(out.join("kfold-trials.json")).unwrap();
-    let r: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let r = kfold(&data, &out, "trials", "3", Some(&models));
     let folds = r["folds"].as_array().unwrap();
     assert_eq!(folds.len(), 3);
     let mut tested: Vec<String> = Vec::new();

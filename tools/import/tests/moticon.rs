@@ -213,18 +213,7 @@ fn a_short_gap_of_one_insole_is_interpolated_between_its_neighbours() {
     let (mut l, first) = lines("230927_102231.txt");
     let whole = parse_lines(&l).unwrap();
     // Blank the right insole's fields on 3 rows well inside the recording.
-    let row = first + 400;
-    let header = l[first - 1].trim_start_matches("# ").to_string();
-    let names: Vec<&str> = header.split('\t').collect();
-    for line in l.iter_mut().skip(row).take(3) {
-        let mut f: Vec<String> = line.split('\t').map(str::to_string).collect();
-        for (k, n) in names.iter().enumerate() {
-            if n.starts_with("right ") && k < f.len() {
-                f[k].clear();
-            }
-        }
-        *line = f.join("\t");
-    }
+    blank(&mut l, first, 400, 3, "right");
     let r = parse_lines(&l).unwrap();
     assert_eq!(r.filled[1], whole.filled[1] + 3);
     assert_eq!(r.trial.len(), whole.trial.len());
@@ -295,18 +284,8 @@ fn bad_exports_are_refused_by_line_column_and_what_was_expected() {
     assert!(e.contains("0.0200 s apart") && e.contains("100 Hz"), "{e}");
 
     // 0.3 s without the left insole.
-    let header = orig[first - 1].trim_start_matches("# ").to_string();
-    let names: Vec<&str> = header.split('\t').collect();
     let mut l = orig.clone();
-    for line in l.iter_mut().skip(first + 300).take(30) {
-        let mut f: Vec<String> = line.split('\t').map(str::to_string).collect();
-        for (k, n) in names.iter().enumerate() {
-            if n.starts_with("left ") && k < f.len() {
-                f[k].clear();
-            }
-        }
-        *line = f.join("\t");
-    }
+    blank(&mut l, first, 300, 30, "left");
     let e = err(&l);
     assert!(
         e.contains("the left insole has no data for 0.30 s") && e.contains("split the recording"),

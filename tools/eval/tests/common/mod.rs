@@ -52,3 +52,57 @@ pub fn ok(out: &Output) {
         String::from_utf8_lossy(&out.stderr)
     );
 }
+
+/// A JSON file the run wrote.
+pub fn json(p: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    serde_json::from_str(&text).unwrap()
+}
+
+/// A JSON array of strings.
+pub fn strings(v: &serde_json::Value) -> Vec<String> {
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s.as_str().unwrap().to_string())
+        .collect()
+}
+
+/// The smallest training that runs the path: tests check the path, not the accuracy.
+pub const TINY: &[&str] = &[
+    "--epochs", "1", "--stride", "10", "--hidden", "8", "--jobs", "2",
+];
+
+/// Runs `exo-eval kfold` with [`TINY`] trainings (and `--keep-models` when given) and returns
+/// its `kfold-<over>.json`.
+pub fn kfold(
+    data: &Path,
+    out: &Path,
+    over: &str,
+    folds: &str,
+    keep: Option<&Path>,
+) -> serde_json::Value {
+    let mut args = vec![
+        "kfold",
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--over",
+        over,
+        "--folds",
+        folds,
+    ];
+    args.extend_from_slice(TINY);
+    if let Some(k) = keep {
+        args.extend_from_slice(&["--keep-models", k.to_str().unwrap()]);
+    }
+    let o = exo_eval(&args);
+    ok(&o);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        stdout.contains(&format!("folds over {over}: MAE")),
+        "{stdout}"
+    );
+    json(&out.join(format!("kfold-{over}.json")))
+}
