@@ -62,10 +62,12 @@ pub const REGION: [usize; CELLS] = [
 /// An export that could not be imported.
 #[derive(Debug, thiserror::Error)]
 pub enum MoticonError {
-    #[error("{path}: {source}")]
+    // `error`, not `source`: the message already carries it, so a report that prints the
+    // chain of causes does not say it twice
+    #[error("{path}: {error}")]
     Io {
         path: PathBuf,
-        source: std::io::Error,
+        error: std::io::Error,
     },
     #[error("{path}: line {line}: {detail}")]
     Line {
@@ -289,18 +291,18 @@ fn text(bytes: &[u8]) -> String {
 
 /// Reads one export and converts it piece by piece ([`parse_split`]).
 pub fn read_split(path: &Path) -> Result<Pieces, MoticonError> {
-    let bytes = std::fs::read(path).map_err(|source| MoticonError::Io {
+    let bytes = std::fs::read(path).map_err(|error| MoticonError::Io {
         path: path.to_path_buf(),
-        source,
+        error,
     })?;
     parse_split(path, &bytes)
 }
 
 /// Reads and converts one export.
 pub fn read(path: &Path) -> Result<Recording, MoticonError> {
-    let bytes = std::fs::read(path).map_err(|source| MoticonError::Io {
+    let bytes = std::fs::read(path).map_err(|error| MoticonError::Io {
         path: path.to_path_buf(),
-        source,
+        error,
     })?;
     parse(path, &bytes)
 }
