@@ -279,12 +279,12 @@ fn from_matrix(m: &Matrix3<f64>) -> Rotation {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod testing {
     use super::*;
 
     /// A crude walking shank in its own frame: standing, then a 1 Hz gait whose swing is a
     /// large positive `x` rotation and whose stance a slower negative one.
-    fn walk(frames: usize) -> Vec<[f32; 6]> {
+    pub(crate) fn walk(frames: usize) -> Vec<[f32; 6]> {
         (0..frames)
             .map(|k| {
                 let t = k as f64 / 100.0;
@@ -310,6 +310,12 @@ mod tests {
             })
             .collect()
     }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::testing::walk;
+    use super::*;
 
     fn mounted(frames: &[[f32; 6]], r: &Rotation) -> Vec<[f32; 6]> {
         frames

@@ -6,6 +6,8 @@
 //! * [`kernels`]: the SIMD kernels of the predictor (scalar reference, SSE2, AVX2 + FMA, NEON);
 //! * [`lstm`]: [`lstm::Predictor`], allocation-free streaming inference over the last n frames;
 //! * [`gait`]: [`gait::GaitTracker`], phases and swing-onset / heel-strike events per foot;
+//! * [`session`]: a wearer's session calibration of a model (from a recording or the live
+//!   frames);
 //! * [`step`]: the per-frame prediction step ([`step::PredictionStep`]) used live and offline,
 //!   and the live predictor's frame step ([`step::FrameStep`]).
 
@@ -14,4 +16,5 @@ pub mod gait;
 pub mod kernels;
 pub mod lstm;
 pub mod model;
+pub mod session;
 pub mod step;

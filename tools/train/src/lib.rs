@@ -21,7 +21,6 @@ pub mod finetune;
 pub mod net;
 pub mod progress;
 pub mod robust;
-pub mod session;
 pub mod train;
 pub mod trials;
 

@@ -12,7 +12,7 @@
 //! * [`Augment`]: random rotations, axis-sign flips (a sensor strapped on the other way), gains
 //!   and IMU-to-force time shifts applied to training windows.
 
-use exo_predict::align::{self, AlignConfig, Rotation};
+use exo_predict::align::{self, Rotation};
 use exo_shared::payload::IMU_CHANNELS;
 use rand::Rng;
 use serde::Serialize;
@@ -23,8 +23,6 @@ use crate::trials::{Data, TrialData};
 pub const TOE_ARM_N: f32 = 100.0;
 /// A toe-off is the toe force falling through this after being armed, N.
 pub const TOE_OFF_N: f32 = 50.0;
-/// |gyr| below this on every site counts as standing still, rad/s.
-pub const STILL_GYR: f32 = 0.3;
 
 /// Per-site rotations of one trial and a note when a site could not be calibrated (it keeps
 /// the identity: its raw axes).
@@ -51,57 +49,14 @@ pub fn calibrate(data: &Data, t: &TrialData) -> (Vec<Rotation>, Option<String>) 
     (rots, note)
 }
 
-/// The calibration estimate of each of `sites` IMU sites from input rows `x`
-/// (`[frames][6 * sites]`).
-pub fn estimate_rows(x: &[f32], sites: usize) -> Vec<Result<align::Estimate, align::AlignError>> {
-    let ni = sites * IMU_CHANNELS;
-    (0..sites)
-        .map(|k| {
-            let frames = x
-                .chunks_exact(ni)
-                .map(|row| &row[k * IMU_CHANNELS..(k + 1) * IMU_CHANNELS]);
-            align::estimate(frames, &AlignConfig::default())
-        })
-        .collect()
-}
+pub use exo_predict::session::{estimate_rows, quiet_standing_load};
 
-/// The trial's quiet-standing load: the median over the still frames (every site's
-/// `|gyr| < 0.3 rad/s`) of the sum of its force cells, in the dataset's unit. Without still
-/// frames, the median over the frames carrying at least half the peak total. `None` when the
-/// trial carries no force.
+/// The trial's quiet-standing load ([`quiet_standing_load`]: the median over the still frames of
+/// the sum of its force cells), in the dataset's unit. `None` when the trial carries no force.
 pub fn standing_load(data: &Data, t: &TrialData) -> Option<f32> {
     let no = data.n_outputs();
     let total: Vec<f32> = t.y.chunks_exact(no).map(|r| r.iter().sum()).collect();
     quiet_standing_load(&t.x, data.n_inputs(), &total)
-}
-
-/// [`standing_load`] from input rows `x` (`[frames][ni]`) and the force total of each frame.
-pub fn quiet_standing_load(x: &[f32], ni: usize, total: &[f32]) -> Option<f32> {
-    let still: Vec<f32> = x
-        .chunks_exact(ni)
-        .zip(total)
-        .filter(|(row, _)| {
-            row.chunks_exact(IMU_CHANNELS)
-                .all(|s| (s[3] * s[3] + s[4] * s[4] + s[5] * s[5]).sqrt() < STILL_GYR)
-        })
-        .map(|(_, &v)| v)
-        .collect();
-    let peak = total.iter().copied().fold(0.0f32, f32::max);
-    let pick = if still.len() >= 50 {
-        still
-    } else {
-        total.iter().copied().filter(|&v| v >= 0.5 * peak).collect()
-    };
-    let m = median(pick)?;
-    (m.is_finite() && m > 0.0).then_some(m)
-}
-
-fn median(mut v: Vec<f32>) -> Option<f32> {
-    if v.is_empty() {
-        return None;
-    }
-    v.sort_by(f32::total_cmp);
-    Some(v[v.len() / 2])
 }
 
 /// Measured toe-offs of a trial (frame indices, both feet): the toe force (N, `unit` = the
@@ -233,11 +188,5 @@ mod tests {
         assert!(w[17] > 1.0 && w[17] < w[19]);
         assert_eq!(w[0], 1.0);
         assert_eq!(frame_weights(5, &[2], 0.0, 3.0), vec![1.0; 5]);
-    }
-
-    #[test]
-    fn median_picks_the_middle() {
-        assert_eq!(median(vec![3.0, 1.0, 2.0]), Some(2.0));
-        assert_eq!(median(vec![]), None);
     }
 }

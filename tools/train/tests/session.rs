@@ -1,4 +1,4 @@
-//! `exo-calibrate`'s step (`exo_train::session::calibrate`): a wearer's recording makes the
+//! `exo-calibrate`'s step (`exo_predict::session::calibrate`): a wearer's recording makes the
 //! model independent of how the sensors were strapped on (a trial turned upside down and
 //! rotated predicts what the original predicts), the load comes from the recording's force or
 //! is given, and what cannot be calibrated is refused by site. On real walking (the Moticon
@@ -9,10 +9,10 @@ mod common;
 use exo_predict::gait::GaitConfig;
 use exo_predict::lstm::reference_forward;
 use exo_predict::model::Model;
+use exo_predict::session::{LoadFrom, SessionError, calibrate};
 use exo_shared::dataset::{Trial, read_dataset};
 use exo_train::config::TrainConfig;
 use exo_train::data::Split;
-use exo_train::session::{LoadFrom, SessionError, calibrate};
 use exo_train::train_and_save;
 use exo_train::trials::Data;
 

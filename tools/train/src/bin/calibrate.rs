@@ -1,12 +1,12 @@
 //! `exo-calibrate`: a wearer's session calibration of a model, from a recording of standing
-//! then walking. See `exo-calibrate --help` and `exo_train::session`.
+//! then walking. See `exo-calibrate --help` and `exo_predict::session`.
 
 use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Parser;
 use exo_predict::model::Model;
-use exo_train::session::{LoadFrom, calibrate};
+use exo_predict::session::{LoadFrom, calibrate};
 
 /// Calibrates a model for one wearer: from a trial CSV of the wearer standing still for a second
 /// and then walking at least 10 steps (e.g. `exo-record export` of a short session), the IMU
