@@ -1,12 +1,19 @@
 //! Raw samples as the wireless sensors would deliver them: own clocks with offset and drift,
 //! packets of several samples, radio latency with jitter, and lost packets.
+//!
+//! A stream is one session: the sensors are strapped on once, at its start (the
+//! [`TrialSensors`] of its first trial), and stay on through every trial and cycle it walks.
+//! A dataset's trials ([`super::trial_to_dataset`]) are separate recordings, each with its own
+//! strapping. (Until 24 Dec 2026 a stream re-strapped the sensors for every trial, every 30 s
+//! of a live run, which no wearer does; a live calibration made in one trial was then wrong in
+//! the next.)
 
 use exo_shared::{AssistCommand, ImuSample, MAX_CELLS, PlantarSample, cell, flags};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
-use super::sensors::{INSOLE_JITTER_S, InsoleState};
+use super::sensors::{INSOLE_JITTER_S, InsoleState, TrialSensors};
 use super::wearer::{AssistEffect, AssistStats, Wearer};
 use super::{NOISE, SubjectParams, TrialPlan, mix};
 
@@ -138,6 +145,8 @@ pub struct RawStream {
     devices: [Device; DEVICES],
     walks: Walks,
     assists: AssistStats,
+    /// The session's sensors (strapped on for the first trial, kept for all).
+    sensors: Option<TrialSensors>,
 }
 
 impl RawStream {
@@ -176,6 +185,9 @@ impl RawStream {
             starts.push(total);
             total += p.duration_s.max(0.0);
         }
+        let sensors = plans
+            .first()
+            .map(|p| TrialSensors::draw(Self::cycle_seed(seed, 0), subject, &p.name));
         let devices = std::array::from_fn(|d| {
             let mut rng =
                 ChaCha8Rng::seed_from_u64(mix(mix(seed, subject.key), 0xDE71CE + d as u64));
@@ -219,6 +231,7 @@ impl RawStream {
             devices,
             walks: Walks::default(),
             assists: AssistStats::default(),
+            sensors,
         }
     }
 
@@ -334,8 +347,15 @@ impl RawStream {
                 self.t0_host_ns + (s * 1e9).round() as u64
             };
             let (subject, plans, seed) = (&self.subject, &self.plans, self.seed);
+            let session = &self.sensors;
             let wearer = self.walks.get((cyc, plan), || {
-                Wearer::new(subject, &plans[plan], Self::cycle_seed(seed, cyc), t0_trial)
+                let seed = Self::cycle_seed(seed, cyc);
+                match session {
+                    Some(s) => {
+                        Wearer::with_sensors(subject, &plans[plan], seed, t0_trial, s.clone())
+                    }
+                    None => Wearer::new(subject, &plans[plan], seed, t0_trial),
+                }
             });
             wearer.mark_sampled(t_trial + if d < 2 { 0.0 } else { 0.03 });
             let (walker, sensors) = (wearer.walker(), wearer.sensors());
@@ -512,5 +532,44 @@ impl<F: FnMut() -> Option<AssistCommand>> Iterator for ClosedLoop<F> {
         let s = self.stream.next()?;
         self.last_recv_ns = s.t_recv_ns();
         Some(s)
+    }
+}
+
+#[cfg(test)]
+mod session_tests {
+    use super::*;
+    use crate::sim::paper_protocol;
+
+    /// Regression: a live stream re-strapped its sensors for every trial (every 30 s), so a
+    /// wearer's live calibration from one trial was wrong in the next.
+    #[test]
+    fn live_stream_restrapped_its_sensors_every_trial() {
+        let s = SubjectParams::generate(1, 9);
+        let plans: Vec<TrialPlan> = paper_protocol(1, &s).into_iter().take(2).collect();
+        let second = TrialSensors::draw(1, &s, &plans[1].name);
+        let first = TrialSensors::draw(1, &s, &plans[0].name);
+        assert_ne!(
+            first.mount_deg, second.mount_deg,
+            "the dataset's trials differ"
+        );
+        let t1 = plans[0].duration_s;
+        let mut stream = RawStream::new(&s, plans, 1, 0, false);
+        let mut seen = false;
+        for x in stream.by_ref() {
+            if x.t_recv_ns() as f64 * 1e-9 > t1 + 1.0 {
+                seen = true;
+                break;
+            }
+        }
+        assert!(seen);
+        let w = stream
+            .walks
+            .slots
+            .iter()
+            .flatten()
+            .find(|(k, _)| *k == (0, 1))
+            .map(|(_, w)| w)
+            .expect("the second trial is being walked");
+        assert_eq!(w.sensors().mount_deg, first.mount_deg);
     }
 }

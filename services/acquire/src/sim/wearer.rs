@@ -90,6 +90,20 @@ impl Wearer {
         }
     }
 
+    /// [`Wearer::new`] with the sensors of another trial still strapped on (a live session).
+    pub fn with_sensors(
+        subject: &SubjectParams,
+        plan: &TrialPlan,
+        seed: u64,
+        t0_host_ns: u64,
+        sensors: TrialSensors,
+    ) -> Self {
+        Self {
+            sensors,
+            ..Self::new(subject, plan, seed, t0_host_ns)
+        }
+    }
+
     /// The walk as it stands (events change with the assists received).
     pub fn walker(&self) -> &Walker {
         &self.walker
