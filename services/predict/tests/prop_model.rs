@@ -54,10 +54,11 @@ fn build(
     safetensors::serialize(views, &Some(metadata.clone())).unwrap()
 }
 
-/// The weights of a loaded model by tensor name.
+/// The weights of a loaded model by tensor name, as in its file (before an IMU calibration is
+/// folded into the input weights).
 fn weights(m: &Model) -> HashMap<String, Vec<f32>> {
     let mut w = HashMap::new();
-    let l = m.lstm();
+    let l = m.file_lstm();
     w.insert("lstm.weight_ih_l0".to_string(), l.w_ih.clone());
     w.insert("lstm.weight_hh_l0".to_string(), l.w_hh.clone());
     w.insert("lstm.bias_ih_l0".to_string(), l.b_ih.clone());
@@ -269,11 +270,12 @@ proptest! {
         let bytes = build(&p.tensors, &md);
         match Model::from_bytes(&bytes) {
             Ok(m) => {
-                let got = serde_json::to_value(m.meta()).unwrap()[&key].clone();
+                let got = serde_json::to_value(m.file_meta()).unwrap()[&key].clone();
                 match &replacement {
-                    // only a field with a default may be left out
+                    // only a field with a default, or format 2's optional ones, may be left out
                     None => prop_assert!(
-                        ["frame_rate_hz", "force_unit", "training", "metrics"].contains(&key.as_str()),
+                        ["frame_rate_hz", "force_unit", "training", "metrics", "align", "load"]
+                            .contains(&key.as_str()),
                         "{} left out was accepted", key
                     ),
                     // a value in the field's domain: the model carries it
