@@ -333,6 +333,9 @@ fn kill_9_of_a_middle_stage_is_restarted_and_the_flow_resumes() {
     stop_and_check_clean(sup, &prefix, Some(obs), &dir);
 }
 
+/// Also the live session calibration: after 10 s of the wearer standing and walking, the
+/// wearer's IMU mounting and load are swapped into the predictor (the simulated s10's sensors
+/// sit 20-odd degrees from the bundled model's training mean), and its predictions are scored.
 #[test]
 fn main_job_prints_a_summary_with_predictions_and_assists() {
     let dir = temp_dir("mainjob");
@@ -341,11 +344,11 @@ fn main_job_prints_a_summary_with_predictions_and_assists() {
     let o = out.display().to_string();
     let mut exo = Proc::spawn(
         "exo",
-        &["--duration", "15", "--out", &o, "--prefix", &prefix],
+        &["--duration", "22", "--out", &o, "--prefix", &prefix],
         &prefix,
         &dir.join("exo.log"),
     );
-    let status = exo.wait_timeout(Duration::from_secs(60));
+    let status = exo.wait_timeout(Duration::from_secs(80));
     let log = read(&dir.join("exo.log"));
     assert!(
         status.is_some_and(|s| s.success()),
@@ -359,6 +362,32 @@ fn main_job_prints_a_summary_with_predictions_and_assists() {
     assert!(counts["predictions"].as_u64().unwrap() > 1000, "{summary}");
     assert!(counts["commands"].as_u64().unwrap() > 0, "{summary}");
     assert!(summary["force"]["mae_n"].as_f64().is_some(), "{summary}");
+    let cal = &summary["calibration"];
+    assert_eq!(cal["swapped_in"].as_u64(), Some(1), "{cal}\n{log}");
+    let first = &cal["calibrations"][0];
+    assert!(first["max_change_deg"].as_f64().unwrap() > 5.0, "{cal}");
+    let file = first["file"].as_str().unwrap();
+    let m = exo_predict::model::ModelFile::load(file).expect("the calibration file loads");
+    let align = m
+        .file_meta()
+        .align
+        .as_ref()
+        .expect("a calibration of the mounting");
+    assert!(
+        align
+            .source
+            .contains("session calibration from the live frames"),
+        "{}",
+        align.source
+    );
+    assert_eq!(
+        format!("{:016x}", m.model_id()),
+        first["model_id"].as_str().unwrap()
+    );
+    assert!(
+        cal["force_calibrated"]["scored"].as_u64().unwrap() > 1000,
+        "the calibrated model's predictions were acted on: {cal}"
+    );
     // Regression: every run left its prefix's iceoryx2 node counter segment in /dev/shm.
     let left = exo_tests::bus_files(&prefix);
     assert!(left.is_empty(), "the main job left bus files: {left:?}");

@@ -256,6 +256,19 @@ impl SessionWindow {
         self.trial.force_mask = self.valid.iter().fold(u32::MAX, |m, v| m & v);
     }
 
+    /// Keeps only the last `cap` frames (what a calibration should see: the window, not up to
+    /// half as much again).
+    pub fn trim(&mut self) {
+        if self.trial.len() > self.cap {
+            let drop = self.trial.len() - self.cap;
+            self.trial.t.drain(..drop);
+            self.trial.imu.drain(..drop);
+            self.trial.force.drain(..drop);
+            self.valid.drain(..drop);
+            self.trial.force_mask = self.valid.iter().fold(u32::MAX, |m, v| m & v);
+        }
+    }
+
     /// Frames kept.
     pub fn len(&self) -> usize {
         self.trial.len()
@@ -402,6 +415,7 @@ impl LiveCalibration {
                 .round()
                 .max(1.0) as u64;
         self.tries += 1;
+        self.window.trim();
         let label = format!(
             "the live frames of {:.1}..{:.1} s",
             self.window.trial().t.first().copied().unwrap_or(0.0),
@@ -580,6 +594,9 @@ mod tests {
             "{}",
             t.t[t.len() - 1]
         );
+        w.trim();
+        assert_eq!(w.len(), 100);
+        assert!((w.trial().t[0] - 3.0).abs() < 1e-9);
     }
 
     #[test]

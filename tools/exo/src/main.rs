@@ -5,6 +5,8 @@
 //! The live view and the summary come from read-only observer subscriptions ([`exo_observe`]):
 //! they can fall behind and miss samples, never slow a stage.
 
+mod calibration;
+
 use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -44,6 +46,14 @@ struct Args {
     /// No per-second lines, only the summary.
     #[arg(long)]
     quiet: bool,
+    /// Do not calibrate the wearer live (by default the wearer's IMU mounting and
+    /// quiet-standing load are estimated from the frames and swapped into the predictor once
+    /// the wearer has stood and walked, and again when a sensor is strapped on differently).
+    #[arg(long)]
+    no_calibrate: bool,
+    /// First live calibration after this many seconds of frames.
+    #[arg(long, default_value_t = 10.0)]
+    calibrate_after: f64,
 }
 
 fn main() -> ExitCode {
@@ -73,6 +83,8 @@ struct Live {
     model_id: u64,
     assists: [u64; FEET],
     restarts: u64,
+    /// Model ids of the live calibrations swapped in (kept when the calibrator is gone).
+    calibrated_ids: Vec<u64>,
 }
 
 fn run(args: Args) -> anyhow::Result<()> {
@@ -113,6 +125,23 @@ fn run(args: Args) -> anyhow::Result<()> {
         commands: bus.observer(&topics::COMMANDS, 64)?,
         events: bus.observer(&topics::ACTUATOR_EVENTS, 256)?,
     };
+    let mut cal = if args.no_calibrate {
+        None
+    } else {
+        let cfg = exo_predict::session::LiveConfig {
+            after_s: args.calibrate_after,
+            ..Default::default()
+        };
+        match predictor_model(&pipeline).and_then(|m| {
+            calibration::Calibrator::new(m, cfg, &out, &prefix).map_err(anyhow::Error::from)
+        }) {
+            Ok(c) => Some(c),
+            Err(e) => {
+                println!("exo: live calibration off: {e:#}");
+                None
+            }
+        }
+    };
     let mut sup = Supervisor::start_with(pipeline, &shutdown)?;
     println!("exo: all services ready; Ctrl-C to stop");
 
@@ -120,13 +149,27 @@ fn run(args: Args) -> anyhow::Result<()> {
     let until = args.duration.map(|d| t_start + (d * 1e9) as u64);
     let mut chain = Chain::new();
     let mut acc = Accuracy::new(&GaitConfig::default())?;
+    // The predictions of the calibrated models only.
+    let mut acc_cal = Accuracy::new(&GaitConfig::default())?;
     let mut live = Live::default();
     let mut next_line = t_start + 1_000_000_000;
     let mut prev_counts = chain.counts;
     let stdout = std::io::stdout();
     while !shutdown.requested() && until.is_none_or(|u| clock::now_ns() < u) {
         obs.frames.wait(Duration::from_millis(50))?;
-        drain(&obs, &mut chain, &mut acc, &mut live)?;
+        let mut scores = Scores {
+            acc: &mut acc,
+            acc_cal: &mut acc_cal,
+            cal: cal.as_mut(),
+            t_start,
+        };
+        drain(&obs, &mut chain, &mut scores, &mut live)?;
+        if let Some(c) = cal.as_mut() {
+            c.poll();
+            if c.ids.len() != live.calibrated_ids.len() {
+                live.calibrated_ids = c.ids.clone();
+            }
+        }
         for ev in sup.poll()? {
             if matches!(ev, SupervisorEvent::Restarted { .. }) {
                 live.restarts += 1;
@@ -148,8 +191,15 @@ fn run(args: Args) -> anyhow::Result<()> {
     let statuses = sup.status();
     let report = sup.stop()?;
     // What was still in flight when the services stopped.
-    drain(&obs, &mut chain, &mut acc, &mut live)?;
+    let mut scores = Scores {
+        acc: &mut acc,
+        acc_cal: &mut acc_cal,
+        cal: None,
+        t_start,
+    };
+    drain(&obs, &mut chain, &mut scores, &mut live)?;
     let mut summary = summary(&chain, &acc, &live, elapsed, &prefix, &statuses);
+    calibration_summary(&mut summary, cal.as_ref(), &acc_cal, args.no_calibrate);
     if let Some((line, json)) = &sample {
         summary.0.push_str(&format!("subject         {line}\n"));
         summary.1["subject"] = json.clone();
@@ -186,18 +236,32 @@ fn run(args: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// What the frames and predictions are scored into, and the live calibration they feed.
+struct Scores<'a> {
+    acc: &'a mut Accuracy,
+    acc_cal: &'a mut Accuracy,
+    cal: Option<&'a mut calibration::Calibrator>,
+    t_start: u64,
+}
+
 fn drain(
     obs: &Observers,
     chain: &mut Chain,
-    acc: &mut Accuracy,
+    sc: &mut Scores<'_>,
     live: &mut Live,
 ) -> anyhow::Result<()> {
     obs.imu.drain(|s| chain.imu(s))?;
     obs.plantar.drain(|s| chain.plantar(s))?;
     obs.frames.drain(|f| {
         chain.frame(f);
-        acc.frame(f);
+        sc.acc.frame(f);
+        sc.acc_cal.frame(f);
+        if let Some(c) = sc.cal.as_deref_mut() {
+            c.frame(f, clock::now_ns().saturating_sub(sc.t_start) as f64 * 1e-9);
+        }
     })?;
+    let acc = &mut *sc.acc;
+    let acc_cal = &mut *sc.acc_cal;
     obs.predictions.drain(|p| {
         chain.prediction(p);
         if p.role == role::ACTIVE && live.last_active_frame.is_none_or(|k| p.frame_index > k) {
@@ -205,6 +269,9 @@ fn drain(
             live.horizon = p.horizon;
             live.model_id = p.model_id;
             acc.prediction(p);
+            if live.calibrated_ids.contains(&p.model_id) {
+                acc_cal.prediction(p);
+            }
         }
     })?;
     obs.commands.drain(|c| {
@@ -353,6 +420,88 @@ fn out_of_sample(pipeline: &Pipeline) -> Option<(String, serde_json::Value)> {
         line,
         serde_json::json!({"id": id, "seed": seed, "model": "bundled", "in_training_data": seen, "trained_on": list}),
     ))
+}
+
+/// The model the pipeline's predictor runs: its `--model FILE` (relative to the service's
+/// directory), else the bundled one.
+fn predictor_model(pipeline: &Pipeline) -> anyhow::Result<exo_predict::model::Model> {
+    let predict = pipeline
+        .services
+        .iter()
+        .find(|s| s.command.ends_with("exo-predict"))
+        .context("the pipeline has no exo-predict service")?;
+    let file = predict
+        .args
+        .iter()
+        .position(|a| a == "--model")
+        .and_then(|i| predict.args.get(i + 1));
+    Ok(match file {
+        Some(f) => exo_predict::model::ModelFile::load(predict.cwd.join(f))?,
+        None => exo_predict::model::Model::from_bytes(BUNDLED_MODEL)
+            .map_err(|e| anyhow::anyhow!("the bundled model: {e}"))?,
+    })
+}
+
+/// The live calibration's lines of the summary.
+fn calibration_summary(
+    summary: &mut (String, serde_json::Value),
+    cal: Option<&calibration::Calibrator>,
+    acc_cal: &Accuracy,
+    off: bool,
+) {
+    use std::fmt::Write as _;
+    let w = &mut summary.0;
+    let Some(c) = cal else {
+        let _ = writeln!(
+            w,
+            "calibration     {}",
+            if off {
+                "off (--no-calibrate): the model's own IMU mounting and load"
+            } else {
+                "off: the model has nothing to calibrate"
+            }
+        );
+        summary.1["calibration"] = serde_json::json!({"enabled": false});
+        return;
+    };
+    let swapped: Vec<&calibration::Applied> = c.applied.iter().filter(|a| a.swapped).collect();
+    match swapped.first() {
+        None => {
+            let why = c
+                .applied
+                .last()
+                .map(|a| format!("calibration {} not swapped in: {}", c.applied.len(), a.swap))
+                .or_else(|| c.last_reason.clone())
+                .unwrap_or_else(|| "the run ended before the first try".into());
+            let _ = writeln!(
+                w,
+                "calibration     none made: {why}; the model's own IMU mounting and load were used"
+            );
+        }
+        Some(first) => {
+            let force = acc_cal.force_report();
+            let _ = writeln!(
+                w,
+                "calibration     {} swapped in (first after {:.1} s from {:.0} s of frames: mounting changed by up to {:.1} deg{}); MAE of the calibrated models' predictions {} over {} cell values",
+                swapped.len(),
+                first.at_s,
+                first.from_s,
+                first.max_change_deg,
+                first
+                    .load_n
+                    .map_or(String::new(), |l| format!(", load {l:.0} N")),
+                opt(force.mae_n, "N", 1),
+                force.scored
+            );
+        }
+    }
+    summary.1["calibration"] = serde_json::json!({
+        "enabled": true,
+        "calibrations": c.applied,
+        "swapped_in": swapped.len(),
+        "force_calibrated": acc_cal.force_report(),
+        "last_reason": c.last_reason,
+    });
 }
 
 fn summary(
