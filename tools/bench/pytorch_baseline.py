@@ -3,7 +3,8 @@
 outputs against the fixture the Rust kernels are tested with.
 
 Builds torch.nn.LSTM + nn.Linear/ReLU from a model file (default: the bundled
-services/predict/models/default.safetensors), then
+services/predict/models/default.safetensors; a format-2 model's IMU calibration folded into the
+input weights and its load scaling into the outputs, as exo-predict does), then
 
 * checks them on the windows of services/predict/tests/fixtures/pytorch_reference.json (made
   with numpy from PyTorch's documented equations, make_reference.py): the largest difference,
@@ -23,7 +24,6 @@ import importlib.util
 import json
 import os
 import statistics
-import sys
 import time
 
 import numpy as np
@@ -41,9 +41,33 @@ def fixture_module():
     return mod
 
 
+def fold_calibration(meta, t):
+    """A format-2 model's IMU calibration folded into the input weights and normalisation, as
+    exo-predict's Model does when it loads one (W_ih' = W_ih diag(1/s) R, mean' = R^T m,
+    std' = 1, R block-diagonal over sites and acc/gyr triples), so PyTorch runs the same network
+    on raw sensor axes; and the load scaling (wearer_n / reference_n) as an output factor."""
+    t = dict(t)
+    mean = np.array(meta["input_norm"]["mean"], np.float64)
+    std = np.array(meta["input_norm"]["std"], np.float64)
+    rots = (meta.get("align") or {}).get("rotations", [])
+    if rots:
+        ni = len(mean)
+        r = np.zeros((ni, ni))
+        for k, rk in enumerate(rots):
+            for b in (6 * k, 6 * k + 3):
+                r[b : b + 3, b : b + 3] = np.array(rk, np.float64)
+        w = np.array(t["lstm.weight_ih_l0"], np.float64)
+        t["lstm.weight_ih_l0"] = ((w / std) @ r).astype(np.float32)
+        mean, std = r.T @ mean, np.ones_like(std)
+    load = meta.get("load")
+    factor = load["wearer_n"] / load["reference_n"] if load else 1.0
+    return t, mean.astype(np.float32), std.astype(np.float32), factor
+
+
 class Net(torch.nn.Module):
     def __init__(self, meta, t):
         super().__init__()
+        t, mean, std, factor = fold_calibration(meta, t)
         w_ih = torch.from_numpy(np.array(t["lstm.weight_ih_l0"]))
         hidden = w_ih.shape[0] // 4
         self.lstm = torch.nn.LSTM(w_ih.shape[1], hidden, batch_first=True)
@@ -60,14 +84,14 @@ class Net(torch.nn.Module):
                 lin.bias.copy_(torch.from_numpy(np.array(t[f"fc.{j}.bias"])))
             layers += [torch.nn.ReLU(), lin]
         self.fc = torch.nn.Sequential(*layers)
-        self.mean = torch.tensor(meta["input_norm"]["mean"], dtype=torch.float32)
-        self.std = torch.tensor(meta["input_norm"]["std"], dtype=torch.float32)
+        self.mean = torch.from_numpy(mean)
+        self.std = torch.from_numpy(std)
         scale = meta["output_scale"]
         if "mean" in scale:
-            self.off = torch.tensor(scale["mean"], dtype=torch.float32)
-            self.gain = torch.tensor(scale["std"], dtype=torch.float32)
+            self.off = factor * torch.tensor(scale["mean"], dtype=torch.float32)
+            self.gain = factor * torch.tensor(scale["std"], dtype=torch.float32)
         else:
-            self.gain = torch.tensor(scale["scale"], dtype=torch.float32)
+            self.gain = factor * torch.tensor(scale["scale"], dtype=torch.float32)
             self.off = torch.zeros_like(self.gain)
 
     def forward(self, x):  # x: [B, n, I] raw inputs
@@ -96,8 +120,6 @@ def main():
     a = ap.parse_args()
     ref = fixture_module()
     _, meta, t = ref.load(a.model)
-    if meta.get("align"):
-        sys.exit(f"{a.model}: a model with an IMU calibration (align); this baseline runs raw-axis models")
     net = Net(meta, t).eval()
     n = a.n or meta["n"]
     # the fixture's windows, when the model is the one it was made from
@@ -111,8 +133,7 @@ def main():
                 got = net(torch.tensor([w], dtype=torch.float32))[0].numpy()
                 diff = max(diff, float(np.max(np.abs(got.astype(np.float64) - np.array(want)))))
     rng = np.random.default_rng(1)
-    mean = np.array(meta["input_norm"]["mean"], np.float32)
-    std = np.array(meta["input_norm"]["std"], np.float32)
+    mean, std = net.mean.numpy(), np.array(meta["input_norm"]["std"], np.float32)
     x = torch.from_numpy((mean + std * rng.standard_normal((1, n, len(mean)))).astype(np.float32))
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
