@@ -1294,15 +1294,18 @@ fn fold_rotation(
     for row in 0..g {
         for j in 0..ni {
             let base = (j / 3) * 3;
+            // in f64, rounded once: the folded weight is as close to W diag(1/s) R as f32 allows
             w[row * ni + j] = (base..base + 3)
-                .map(|k| lstm.w_ih[row * ni + k] / s[k] * r_at(k, j))
-                .sum();
+                .map(|k| lstm.w_ih[row * ni + k] as f64 / s[k] as f64 * r_at(k, j) as f64)
+                .sum::<f64>() as f32;
         }
     }
     let mean = (0..ni)
         .map(|j| {
             let base = (j / 3) * 3;
-            (base..base + 3).map(|k| r_at(k, j) * m[k]).sum()
+            (base..base + 3)
+                .map(|k| r_at(k, j) as f64 * m[k] as f64)
+                .sum::<f64>() as f32
         })
         .collect();
     let mut run_meta = meta.clone();
