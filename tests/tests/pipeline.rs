@@ -362,10 +362,26 @@ fn main_job_prints_a_summary_with_predictions_and_assists() {
     assert!(counts["predictions"].as_u64().unwrap() > 1000, "{summary}");
     assert!(counts["commands"].as_u64().unwrap() > 0, "{summary}");
     assert!(summary["force"]["mae_n"].as_f64().is_some(), "{summary}");
+    let first = first_live_calibration(&summary, &log);
+    assert!(first["max_change_deg"].as_f64().unwrap() > 5.0, "{first}");
+    assert_eq!(first["forced"].as_bool(), Some(false), "{first}");
+    let cal = &summary["calibration"];
+    assert!(
+        cal["force_calibrated"]["scored"].as_u64().unwrap() > 1000,
+        "the calibrated model's predictions were acted on: {cal}"
+    );
+    // Regression: every run left its prefix's iceoryx2 node counter segment in /dev/shm.
+    let left = exo_tests::bus_files(&prefix);
+    assert!(left.is_empty(), "the main job left bus files: {left:?}");
+    assert_bus_clean(&prefix, Duration::ZERO);
+}
+
+/// The main job's first live calibration in `summary`: it was swapped in, and its model file
+/// is the wearer's session calibration the summary names.
+fn first_live_calibration(summary: &serde_json::Value, log: &str) -> serde_json::Value {
     let cal = &summary["calibration"];
     assert_eq!(cal["swapped_in"].as_u64(), Some(1), "{cal}\n{log}");
-    let first = &cal["calibrations"][0];
-    assert!(first["max_change_deg"].as_f64().unwrap() > 5.0, "{cal}");
+    let first = cal["calibrations"][0].clone();
     let file = first["file"].as_str().unwrap();
     let m = exo_predict::model::ModelFile::load(file).expect("the calibration file loads");
     let align = m
@@ -384,14 +400,78 @@ fn main_job_prints_a_summary_with_predictions_and_assists() {
         format!("{:016x}", m.model_id()),
         first["model_id"].as_str().unwrap()
     );
-    assert!(
-        cal["force_calibrated"]["scored"].as_u64().unwrap() > 1000,
-        "the calibrated model's predictions were acted on: {cal}"
+    first
+}
+
+/// A sensor strapped on upside down must not matter: the simulated wearer's left IMU is upside
+/// down for the whole run; the live calibration finds it (a turn of about 180°), swaps the
+/// calibrated model in past the agreement gate (the running model's inputs are known to be
+/// wrong, so agreeing with it tests nothing), and the force error falls to that of a sensor
+/// strapped on right.
+#[test]
+fn a_sensor_strapped_upside_down_is_calibrated_away_live() {
+    let dir = temp_dir("upsidedown");
+    let prefix = unique_prefix();
+    let acquire = [
+        "--source",
+        "sim",
+        "--subject-index",
+        "9",
+        "--seed",
+        "1",
+        "--sim-strap-left",
+        "upside-down",
+    ];
+    let services = pipelines::standard(&["--min-horizon", "12"], &acquire);
+    let pipeline = pipelines::write(&dir, &prefix, &services, "");
+    let out = dir.join("out");
+    let mut exo = Proc::spawn(
+        "exo",
+        &[
+            "--pipeline",
+            &pipeline.display().to_string(),
+            "--duration",
+            "24",
+            "--out",
+            &out.display().to_string(),
+            "--quiet",
+        ],
+        &prefix,
+        &dir.join("exo.log"),
     );
-    // Regression: every run left its prefix's iceoryx2 node counter segment in /dev/shm.
-    let left = exo_tests::bus_files(&prefix);
-    assert!(left.is_empty(), "the main job left bus files: {left:?}");
-    assert_bus_clean(&prefix, Duration::ZERO);
+    let status = exo.wait_timeout(Duration::from_secs(90));
+    let log = read(&dir.join("exo.log"));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "exo failed: {status:?}\n{log}"
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(&read(&out.join("summary.json"))).expect("summary.json");
+    let first = first_live_calibration(&summary, &log);
+    let turn = first["max_change_deg"].as_f64().unwrap();
+    assert!(
+        turn > 150.0,
+        "the upside-down sensor was found turned by {turn} deg"
+    );
+    assert_eq!(first["forced"].as_bool(), Some(true), "{first}");
+    // the error of the calibrated model's predictions, and of the ones before it
+    let all = &summary["force"];
+    let cal = &summary["calibration"]["force_calibrated"];
+    let (n_all, mae_all) = (
+        all["scored"].as_f64().unwrap(),
+        all["mae_n"].as_f64().unwrap(),
+    );
+    let (n_cal, mae_cal) = (
+        cal["scored"].as_f64().unwrap(),
+        cal["mae_n"].as_f64().unwrap(),
+    );
+    assert!(n_cal > 1000.0 && n_all > n_cal + 1000.0, "{all} {cal}");
+    let mae_before = (n_all * mae_all - n_cal * mae_cal) / (n_all - n_cal);
+    assert!(
+        mae_cal < 40.0 && mae_before > 1.5 * mae_cal,
+        "MAE {mae_before:.1} N with the sensor upside down, {mae_cal:.1} N once calibrated"
+    );
+    assert_bus_clean(&prefix, Duration::from_secs(5));
 }
 
 #[test]

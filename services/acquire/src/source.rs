@@ -93,6 +93,27 @@ pub fn parse_gyro_range(s: &str) -> Result<GyroRange, String> {
     }
 }
 
+/// How a simulated IMU is strapped on (`--sim-strap-left`, `--sim-strap-right`).
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SimStrap {
+    /// As intended.
+    Normal,
+    /// Facing the other way: turned 180° about the shank's long axis.
+    Backwards,
+    /// Upside down: turned 180° about the forward axis.
+    UpsideDown,
+}
+
+impl From<SimStrap> for sim::Strap {
+    fn from(s: SimStrap) -> Self {
+        match s {
+            SimStrap::Normal => sim::Strap::Normal,
+            SimStrap::Backwards => sim::Strap::Backwards,
+            SimStrap::UpsideDown => sim::Strap::UpsideDown,
+        }
+    }
+}
+
 /// Where the samples come from and the settings of each source (the command line's flags).
 #[derive(clap::Args, Debug, Clone)]
 pub struct SourceConfig {
@@ -106,6 +127,13 @@ pub struct SourceConfig {
     /// subjects).
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Simulated subject: how its left shank IMU is strapped on for the session (as drawn for
+    /// its first trial unless given), e.g. `upside-down` to watch the calibration undo it.
+    #[arg(long, value_enum)]
+    pub sim_strap_left: Option<SimStrap>,
+    /// Simulated subject: the same for the right shank IMU.
+    #[arg(long, value_enum)]
+    pub sim_strap_right: Option<SimStrap>,
     /// Replay: dataset directory or one trial CSV.
     #[arg(long, required_if_eq("source", "replay"))]
     pub dataset: Option<PathBuf>,
@@ -289,11 +317,17 @@ pub fn open(cfg: &SourceConfig) -> Result<Opened, SourceError> {
                 subject.id, subject.body_mass_kg
             );
             let seed = args.seed;
+            let straps = [args.sim_strap_left, args.sim_strap_right];
             // Closed loop: the simulated wearer feels the assist commands; the inbox is
             // connected to `exo/commands` once the bus is joined (see `Opened::Paced::assists`).
             let inbox = assists.clone();
             let start: StartAt = Box::new(move |t0| {
-                let stream = sim::RawStream::new(&subject, plans, seed, t0, true);
+                let mut stream = sim::RawStream::new(&subject, plans, seed, t0, true);
+                for (sensor, strap) in straps.into_iter().enumerate() {
+                    if let Some(s) = strap {
+                        stream.restrap(sensor, s.into());
+                    }
+                }
                 Box::new(sim::ClosedLoop::new(stream, move || {
                     inbox.borrow().as_ref()?.try_receive().ok().flatten()
                 }))

@@ -513,9 +513,15 @@ impl LiveCalibration {
         self.busy = false;
     }
 
-    /// The offered calibration was not swapped in: later tries compare with the one in use.
+    /// The offered calibration was not swapped in (refused by the swap's checks): later tries
+    /// compare with the one in use, and the next comes after six times the usual interval, not
+    /// to start a refused candidate predictor every few seconds.
     pub fn declined(&mut self) {
         self.busy = false;
+        let every = (self.cfg.every_s * exo_shared::dataset::FRAME_RATE_HZ)
+            .round()
+            .max(1.0) as u64;
+        self.next_try = self.frames + 6 * every;
     }
 }
 
@@ -646,10 +652,20 @@ mod tests {
                 "frame {k}: {o:?}"
             );
         }
+        // declined: the next try waits six intervals
+        live.declined();
+        let n = (1600..6000)
+            .find(|&k| live.frame(&frame(k, &gait, &mount)).is_some())
+            .unwrap();
+        assert!(
+            n >= 1600 + 6 * 400 - 1,
+            "the try after a refusal came at frame {n}"
+        );
         // strapped on again, 40 deg the other way: offered again once the window holds it
         let mount2 = axis_angle([0.0, 0.0, 1.0], -10f64.to_radians());
         let mut again = None;
-        for k in 1600..6000 {
+        let start = n + 1;
+        for k in start..start + 4400 {
             if let Some(o @ LiveOutcome::New { .. }) = live.frame(&frame(k, &gait, &mount2)) {
                 again = Some((k, o));
                 break;
@@ -657,7 +673,7 @@ mod tests {
         }
         let (k, o) = again.expect("the new mounting was never offered");
         assert!(
-            k >= 1600 + 1000,
+            k >= start + 1000,
             "frame {k}: offered while the window held mostly the old mounting"
         );
         let LiveOutcome::New { calibrated, .. } = o else {

@@ -17,6 +17,11 @@ use exo_supervisor::control::{Client, Request};
 
 /// How long a swap may take before the main job stops waiting for it.
 const SWAP_TIMEOUT: Duration = Duration::from_secs(30);
+/// A calibration that turns a sensor by more than this, degrees, is swapped in past the
+/// agreement gate: the running model's inputs are then known to be wrong (a sensor upside
+/// down or facing backwards), so agreeing with it is no test of the candidate. The estimate's
+/// own checks (quiet standing, halves that agree, a decided swing sign) still apply.
+pub const FORCE_ABOVE_DEG: f64 = 60.0;
 
 /// One calibration handed to the pipeline.
 #[derive(Debug, Clone, serde::Serialize)]
@@ -32,6 +37,8 @@ pub struct Applied {
     /// `done`, or why the swap did not happen.
     pub swap: String,
     pub swapped: bool,
+    /// Swapped in past the agreement gate ([`FORCE_ABOVE_DEG`]).
+    pub forced: bool,
 }
 
 /// A swap in flight: the calibration, its index in [`Calibrator::applied`], and where its
@@ -125,6 +132,7 @@ impl Calibrator {
             model_id: format!("{:016x}", c.model.model_id()),
             swap: String::new(),
             swapped: false,
+            forced: max_change_deg > FORCE_ABOVE_DEG,
         };
         if let Err(e) = c.model.save(&file) {
             println!("exo: calibration {k}: {e}; the model in use stays");
@@ -133,17 +141,23 @@ impl Calibrator {
             self.live.declined();
             return;
         }
+        let force = applied.forced;
         println!(
             "exo: [{run_s:4.0} s] calibration {k} of the wearer from the last {seconds:.0} s of frames: \
-             mounting changed by up to {max_change_deg:.1} deg{}; swapping in {}",
+             mounting changed by up to {max_change_deg:.1} deg{}; swapping in {}{}",
             c.load
                 .map_or(String::new(), |l| format!(", quiet-standing load {l:.0} N")),
-            file.display()
+            file.display(),
+            if force {
+                " past the agreement gate (the running model's inputs are turned by more than 60 deg)"
+            } else {
+                ""
+            }
         );
         let (tx, rx) = mpsc::channel();
         let client = self.client.clone();
         std::thread::spawn(move || {
-            let _ = tx.send(swap(&client, &file));
+            let _ = tx.send(swap(&client, &file, force));
         });
         self.applied.push(applied);
         self.pending = Some(Pending {
@@ -187,10 +201,10 @@ impl Calibrator {
 }
 
 /// `exo-ctl swap FILE --wait`: the request, then the swap's state until it ends.
-fn swap(client: &Client, file: &Path) -> (bool, String) {
+fn swap(client: &Client, file: &Path, force: bool) -> (bool, String) {
     let r = match client.request(&Request::Swap {
         model: file.to_path_buf(),
-        force: false,
+        force,
         shadow_frames: None,
     }) {
         Ok(r) => r,

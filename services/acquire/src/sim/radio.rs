@@ -170,6 +170,14 @@ impl RawStream {
         )
     }
 
+    /// The session's IMU `sensor` (0 left, 1 right) strapped on as `strap` from the start
+    /// (e.g. upside down, to see that the calibration undoes it).
+    pub fn restrap(&mut self, sensor: usize, strap: super::Strap) {
+        if let Some(s) = &mut self.sensors {
+            s.restrap(sensor, strap);
+        }
+    }
+
     /// [`RawStream::new`] with another radio.
     pub fn with_config(
         subject: &SubjectParams,

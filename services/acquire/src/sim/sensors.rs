@@ -123,7 +123,28 @@ fn tmul(a: &Mat3, v: [f64; 3]) -> [f64; 3] {
     std::array::from_fn(|j| a[0][j] * v[0] + a[1][j] * v[1] + a[2][j] * v[2])
 }
 
+/// Sensor axes in shank axes: the flip of `strap`, then the small rotation `m` of the strap
+/// (roll, pitch, yaw, degrees).
+fn mounting(m: &[f64; 3], strap: Strap) -> Mat3 {
+    let flip = match strap {
+        Strap::Normal => rot(2, 0.0),
+        Strap::Backwards => rot(2, 180.0),
+        Strap::UpsideDown => rot(0, 180.0),
+    };
+    mul(
+        &mul(&rot(2, m[2]), &rot(1, m[1])),
+        &mul(&rot(0, m[0]), &flip),
+    )
+}
+
 impl TrialSensors {
+    /// The same sensors with IMU `sensor` (0 left, 1 right) strapped on as `strap` (its small
+    /// mounting rotation kept): a wearer's mis-strapping, on purpose.
+    pub fn restrap(&mut self, sensor: usize, strap: Strap) {
+        self.strap[sensor] = strap;
+        self.mount[sensor] = mounting(&self.mount_deg[sensor], strap);
+    }
+
     /// The sensors of the trial `trial` (its name) walked by `subject` with `seed`.
     pub fn draw(seed: u64, subject: &SubjectParams, trial: &str) -> Self {
         let key = mix(mix(mix(seed, subject.key), fnv1a(trial.as_bytes())), 0x5E45);
@@ -146,16 +167,7 @@ impl TrialSensors {
             } else {
                 Strap::Normal
             };
-            let flip = match strap[s] {
-                Strap::Normal => rot(2, 0.0),
-                Strap::Backwards => rot(2, 180.0),
-                Strap::UpsideDown => rot(0, 180.0),
-            };
-            // sensor axes in shank axes: the flip, then the small rotation of the strap
-            mount[s] = mul(
-                &mul(&rot(2, m[2]), &rot(1, m[1])),
-                &mul(&rot(0, m[0]), &flip),
-            );
+            mount[s] = mounting(&m, strap[s]);
             mount_deg[s] = m;
         }
         let drift = |r: &mut ChaCha8Rng, amp: f64| -> [(f64, f64, f64); 3] {
