@@ -88,6 +88,11 @@ struct Live {
 }
 
 fn run(args: Args) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        args.calibrate_after.is_finite() && args.calibrate_after >= 0.0,
+        "--calibrate-after {}: expected a number of seconds >= 0",
+        args.calibrate_after
+    );
     let shutdown = Shutdown::install().context("installing signal handlers")?;
     let mut pipeline = match &args.pipeline {
         Some(p) => Pipeline::from_file(p)?,
