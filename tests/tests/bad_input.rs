@@ -56,6 +56,34 @@ fn corrupt_model_file_is_a_clear_error() {
     remove_bus_files(&prefix);
 }
 
+/// Regression: when a service of the main job's pipeline could not start, `exo` exited with
+/// the error but left its observers' node file on the bus in /dev/shm.
+#[test]
+fn main_job_that_could_not_start_left_its_bus_node() {
+    let dir = temp_dir("nostart");
+    let prefix = unique_prefix();
+    let services = exo_tests::pipelines::standard(&["--model", "/nonexistent/m.safetensors"], &[]);
+    let p = exo_tests::pipelines::write(&dir, &prefix, &services, "");
+    let out = dir.join("out").display().to_string();
+    let (ok, text) = run(
+        "exo",
+        &[
+            "--pipeline",
+            p.to_str().unwrap(),
+            "--duration",
+            "5",
+            "--out",
+            &out,
+        ],
+        &prefix,
+    );
+    assert!(!ok);
+    assert!(text.contains("/nonexistent/m.safetensors"), "{text}");
+    let left = exo_tests::bus_files(&prefix);
+    assert!(left.is_empty(), "exo left bus files: {left:?}");
+    remove_bus_files(&prefix);
+}
+
 #[test]
 fn bad_pipeline_files_are_clear_errors() {
     let dir = temp_dir("badpipe");

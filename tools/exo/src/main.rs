@@ -147,7 +147,18 @@ fn run(args: Args) -> anyhow::Result<()> {
             }
         }
     };
-    let mut sup = Supervisor::start_with(pipeline, &shutdown)?;
+    let mut sup = match Supervisor::start_with(pipeline, &shutdown) {
+        Ok(s) => s,
+        Err(e) => {
+            // Our observers' node would be left in /dev/shm otherwise.
+            drop(obs);
+            drop(bus);
+            if let Err(e) = exo_supervisor::nodes::remove_idle_bus(&prefix) {
+                tracing::debug!("{e}");
+            }
+            return Err(e.into());
+        }
+    };
     println!("exo: all services ready; Ctrl-C to stop");
 
     let t_start = clock::now_ns();
