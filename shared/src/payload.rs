@@ -58,6 +58,10 @@ pub mod flags {
     pub const GAP: u32 = 1 << 3;
     /// Assist command: sent after its planned send time (late, counted).
     pub const LATE: u32 = 1 << 4;
+    /// Prediction: the predictor does not trust its inputs (an IMU does not sit the way the
+    /// model expects: upside down, reversed, still settling after a start). The actuator never
+    /// assists on it.
+    pub const UNTRUSTED: u32 = 1 << 5;
 }
 
 /// Where the samples of a frame came from (`Frame::source`).

@@ -6,6 +6,8 @@
 //! * [`kernels`]: the SIMD kernels of the predictor (scalar reference, SSE2, AVX2 + FMA, NEON);
 //! * [`lstm`]: [`lstm::Predictor`], allocation-free streaming inference over the last n frames;
 //! * [`gait`]: [`gait::GaitTracker`], phases and swing-onset / heel-strike events per foot;
+//! * [`mounting`]: [`mounting::MountingCheck`], whether each IMU still sits the way the running
+//!   model expects (a sensor upside down or reversed holds the assists);
 //! * [`session`]: a wearer's session calibration of a model (from a recording or the live
 //!   frames);
 //! * [`step`]: the per-frame prediction step ([`step::PredictionStep`]) used live and offline,
@@ -16,5 +18,6 @@ pub mod gait;
 pub mod kernels;
 pub mod lstm;
 pub mod model;
+pub mod mounting;
 pub mod session;
 pub mod step;

@@ -204,6 +204,14 @@ pub struct AlignMeta {
     /// from s03/t01`).
     #[serde(default)]
     pub source: String,
+    /// Per site: whether the swing's asymmetry decided the sign of the swing axis `x` (for
+    /// every trial the rotation was estimated from). Only then can the predictor's mounting
+    /// check ([`crate::mounting`]) tell a sensor strapped on back to front; a site whose sign
+    /// came from the fixed rule of its axes (a foot IMU's nearly symmetric swing) is checked
+    /// for gravity only. Absent (files written before the field): every site is judged by its
+    /// swing too.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub swing_known: Option<Vec<bool>>,
 }
 
 /// The load scaling of a model (format 2).
@@ -513,10 +521,12 @@ impl Model {
     }
 
     /// This model with the IMU calibration `rotations` (one per site, e.g. a wearer's, from
-    /// [`crate::align::estimate`]) in place of its own. The model id changes with it.
+    /// [`crate::align::estimate`]; `swing_known`: whether each site's swing decided its axis
+    /// sign, [`AlignMeta::swing_known`]) in place of its own. The model id changes with it.
     pub fn with_calibration(
         &self,
         rotations: Vec<crate::align::Rotation>,
+        swing_known: Option<Vec<bool>>,
         source: &str,
     ) -> Result<Model, ModelError> {
         let mut meta = self.file_meta.clone();
@@ -524,6 +534,7 @@ impl Model {
         meta.align = Some(AlignMeta {
             rotations,
             source: source.to_string(),
+            swing_known,
         });
         Model::new(meta, self.file_lstm.clone(), self.fc.clone())
     }
@@ -1159,6 +1170,18 @@ fn run_form(
                     ),
                 ));
             }
+            if let Some(k) = &a.swing_known
+                && k.len() != sites.len()
+            {
+                return Err(meta_err(
+                    "align.swing_known",
+                    format!(
+                        "{} entries, expected {} (one per IMU site)",
+                        k.len(),
+                        sites.len()
+                    ),
+                ));
+            }
             for (i, r) in a.rotations.iter().enumerate() {
                 if !crate::align::is_rotation(r, 1e-3) {
                     return Err(meta_err(
@@ -1715,7 +1738,7 @@ mod tests {
             crate::align::axis_angle([1.0, 0.0, 0.0], std::f64::consts::PI),
             crate::align::axis_angle([0.2, 0.7, -0.3], 1.3),
         ];
-        let cal = m.with_calibration(rot.to_vec(), "test").unwrap();
+        let cal = m.with_calibration(rot.to_vec(), None, "test").unwrap();
         assert_ne!(cal.model_id(), m.model_id());
         let mut rng = Lcg(5);
         let raw: Vec<Vec<f32>> = (0..6).map(|_| rng.vec(12, 8.0)).collect();
@@ -1768,7 +1791,7 @@ mod tests {
         assert_eq!(back.meta().format, 1);
         assert_eq!(back.lstm(), m.lstm());
         let cal = m
-            .with_calibration(vec![crate::align::IDENTITY; 2], "t")
+            .with_calibration(vec![crate::align::IDENTITY; 2], None, "t")
             .unwrap();
         let bad = rewrite(&cal, |_, j| j["format"] = 1.into());
         let e = load_err(&bad, "v1 with align");
@@ -1780,5 +1803,22 @@ mod tests {
             j["align"]["rotations"].as_array_mut().unwrap().pop();
         });
         assert!(load_err(&few, "one rotation").contains("one per IMU site"));
+        // the swing signs the calibration knew: one per site, kept through a save
+        let known = m
+            .with_calibration(
+                vec![crate::align::IDENTITY; 2],
+                Some(vec![true, false]),
+                "t",
+            )
+            .unwrap();
+        let back = Model::from_bytes(&known.to_bytes().unwrap()).unwrap();
+        let align = back.file_meta().align.as_ref().unwrap();
+        assert_eq!(align.swing_known.as_deref(), Some(&[true, false][..]));
+        let short = rewrite(&known, |_, j| j["align"]["swing_known"] = vec![true].into());
+        let e = load_err(&short, "one swing sign");
+        assert!(
+            e.contains("align.swing_known") && e.contains("one per IMU site"),
+            "{e}"
+        );
     }
 }

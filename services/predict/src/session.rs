@@ -167,8 +167,10 @@ pub fn calibrate(
             }
             rotations.push(e.rotation);
         }
+        let known = sites.iter().map(|s| !sign_unresolved.contains(s)).collect();
         m = m.with_calibration(
             rotations.clone(),
+            Some(known),
             &format!("session calibration from {label}"),
         )?;
     }
@@ -557,7 +559,7 @@ mod tests {
 
     fn calibrated_model() -> Model {
         random_model(20, 20, 2, 8, &[4], 7)
-            .with_calibration(vec![IDENTITY; 2], "test")
+            .with_calibration(vec![IDENTITY; 2], None, "test")
             .unwrap()
             .with_wearer_load(700.0, "test")
             .unwrap()

@@ -21,6 +21,7 @@ use exo_shared::runner::Clock;
 use crate::gait::{GaitConfig, GaitConfigError, GaitTracker};
 use crate::lstm::{PredictError, Predictor};
 use crate::model::Model;
+use crate::mounting::{Mounting, MountingCheck, MountingConfig};
 
 /// One frame's prediction.
 #[derive(Debug, Clone, Copy)]
@@ -33,6 +34,9 @@ pub struct Predicted<'a> {
     pub phase: [u32; FEET],
     /// The gait events ([`exo_shared::payload::event`] bits) of this frame.
     pub events: u32,
+    /// Whether the IMUs sit the way the model expects ([`crate::mounting`]); anything but
+    /// [`Mounting::Ok`] means: no assist on this prediction.
+    pub mounting: Mounting,
 }
 
 /// The per-frame prediction of one model: window, network, gait tracker. See the module docs.
@@ -41,6 +45,7 @@ pub struct PredictionStep {
     model: Model,
     predictor: Predictor,
     gait: GaitTracker,
+    mounting: MountingCheck,
     force_mask: u32,
     input: Vec<f32>,
     output: Vec<f32>,
@@ -52,6 +57,7 @@ impl PredictionStep {
         Ok(Self {
             predictor: Predictor::new(&model),
             gait: GaitTracker::new(gait)?,
+            mounting: MountingCheck::of_model(&model, MountingConfig::default()),
             force_mask: model.force_mask(),
             input: vec![0.0; model.n_inputs()],
             output: vec![0.0; model.n_outputs()],
@@ -69,10 +75,17 @@ impl PredictionStep {
         self.predictor.ready()
     }
 
-    /// Forgets the window and the gait state (a hole in the frames, a new trial).
+    /// The mounting check's verdict after the last frame.
+    pub fn mounting(&self) -> Mounting {
+        self.mounting.verdict()
+    }
+
+    /// Forgets the window, the gait state and the mounting check (a hole in the frames, a new
+    /// trial).
     pub fn reset(&mut self) {
         self.predictor.reset();
         self.gait.reset();
+        self.mounting.reset();
     }
 
     /// Takes one frame of input channels in model order. Once the window is full, predicts,
@@ -80,6 +93,7 @@ impl PredictionStep {
     /// length, not finite) leaves window and gait state as they were.
     pub fn step(&mut self, input: &[f32]) -> Result<Option<Predicted<'_>>, PredictError> {
         self.predictor.push_frame(input)?;
+        self.mounting.update(input);
         self.after_push()
     }
 
@@ -90,6 +104,7 @@ impl PredictionStep {
     ) -> Result<Option<Predicted<'_>>, PredictError> {
         self.model.gather_input(imu, &mut self.input);
         self.predictor.push_frame(&self.input)?;
+        self.mounting.update(&self.input);
         self.after_push()
     }
 
@@ -106,6 +121,7 @@ impl PredictionStep {
             force,
             phase,
             events,
+            mounting: self.mounting.verdict(),
         }))
     }
 }
@@ -256,6 +272,8 @@ pub struct FrameStats {
     pub warmup: u64,
     /// Frames at or before the last one taken (a restarted resampler's rebuilt frames): skipped.
     pub repeated: u64,
+    /// Published predictions marked [`flags::UNTRUSTED`] by the mounting check.
+    pub untrusted: u64,
 }
 
 /// A frame the predictor could not use: the process stops (the supervisor restarts it).
@@ -278,6 +296,7 @@ pub struct FrameStep {
     model_id: u64,
     last_index: Option<u64>,
     warming: bool,
+    mounting: Mounting,
     stats: FrameStats,
 }
 
@@ -293,6 +312,7 @@ impl FrameStep {
             id,
             last_index: None,
             warming: true,
+            mounting: Mounting::Settling,
             stats: FrameStats::default(),
         })
     }
@@ -372,10 +392,42 @@ impl FrameStep {
         out.horizon = self.horizon;
         out.role = self.handover.role_for(f.index);
         out.flags = f.flags & (flags::PROBE | flags::REPLAY | flags::SIMULATED | flags::GAP);
+        let mounting = p.mounting;
+        if !mounting.trusted() {
+            out.flags |= flags::UNTRUSTED;
+            self.stats.untrusted += 1;
+        }
         out.force_mask = self.force_mask;
         out.compute_ns = clock.now_ns() - t_in;
         self.stats.predictions += 1;
+        // a change of the verdict's kind (not of its angle) is logged: rare, not per frame
+        if std::mem::discriminant(&mounting) != std::mem::discriminant(&self.mounting) {
+            self.log_mounting(mounting, f.index);
+        }
+        self.mounting = mounting;
         Ok(true)
+    }
+
+    #[cold]
+    fn log_mounting(&self, now: Mounting, index: u64) {
+        let site = (0..MAX_IMUS)
+            .find(|&k| self.step.mounting.site(k).is_some_and(|m| !m.trusted()))
+            .and_then(|k| self.step.model().sites().get(k));
+        match now {
+            Mounting::Ok if self.step.mounting.active() => {
+                tracing::info!(index, "IMU mounting as the model expects: assists allowed")
+            }
+            Mounting::Ok => {}
+            Mounting::Settling => {
+                tracing::info!(index, "IMU mounting check settling: assists held")
+            }
+            bad => tracing::warn!(
+                index,
+                site = site.map(String::as_str).unwrap_or("?"),
+                "IMU {bad}: assists held until it sits as the model expects (strap it right, \
+                 or calibrate the model to this wearer)"
+            ),
+        }
     }
 }
 
@@ -493,6 +545,48 @@ mod tests {
             }
         }
         got
+    }
+
+    #[test]
+    fn a_sensor_upside_down_marks_the_predictions_untrusted_once_the_check_settled() {
+        // a model calibrated to sensors in the segment frame; the walk of `align`'s tests on
+        // both sites, the second one upside down
+        let cal = model()
+            .with_calibration(vec![crate::align::IDENTITY; 2], None, "test")
+            .unwrap();
+        let walk = crate::align::testing::walk(600);
+        let turn = crate::align::axis_angle([0.0, 1.0, 0.0], std::f64::consts::PI);
+        for (upside_down, want_held_after) in [(false, false), (true, true)] {
+            let clock = ManualClock::new(0);
+            let mut s = FrameStep::new(cal.clone(), &GaitConfig::default(), id()).unwrap();
+            let mut flagged = Vec::new();
+            for (k, w) in walk.iter().enumerate() {
+                let mut f = Frame::zeroed();
+                f.index = k as u64;
+                f.t_frame_ns = k as u64 * FRAME_PERIOD_NS;
+                f.imu[0] = *w;
+                f.imu[1] = *w;
+                if upside_down {
+                    crate::align::rotate_site(&turn, &mut f.imu[1]);
+                }
+                clock.set(f.t_frame_ns + 1_000_000);
+                let mut p = Prediction::zeroed();
+                if s.on_frame(&clock, &f, &mut p).unwrap() {
+                    flagged.push((k, p.flags & flags::UNTRUSTED != 0));
+                }
+            }
+            // settling: the first second is held either way
+            assert!(flagged.iter().filter(|(k, _)| *k < 99).all(|(_, u)| *u));
+            assert!(
+                flagged
+                    .iter()
+                    .filter(|(k, _)| *k >= 99)
+                    .all(|(_, u)| *u == want_held_after),
+                "upside down: {upside_down}"
+            );
+            let held = flagged.iter().filter(|(_, u)| *u).count() as u64;
+            assert_eq!(s.stats().untrusted, held);
+        }
     }
 
     #[test]

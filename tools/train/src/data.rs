@@ -302,6 +302,9 @@ pub struct Prepared {
     pub val: Vec<Window>,
     /// Per trial used: its calibration (identity without `align`).
     pub rotations: Vec<Vec<Rotation>>,
+    /// Per trial used, per site: whether the swing decided the axis sign (false without
+    /// `align`).
+    pub swing_known: Vec<Vec<bool>>,
     /// Per trial used: its quiet-standing load, dataset unit.
     pub loads: Vec<Option<f32>>,
     /// The load targets are scaled to (mean over the training trials), with `load_norm`.
@@ -322,16 +325,20 @@ impl Prepared {
         let used: BTreeSet<usize> = parts.train.iter().chain(&parts.val).copied().collect();
         let mut notes = Vec::new();
         let mut rotations = vec![Vec::new(); data.trials.len()];
+        let mut swing_known = vec![Vec::new(); data.trials.len()];
         let mut loads = vec![None; data.trials.len()];
         let mut xa = vec![Vec::new(); data.trials.len()];
         for &i in &used {
             let t = &data.trials[i];
-            let rots = if cfg.align {
-                let (r, note) = robust::calibrate(data, t);
-                notes.extend(note);
-                r
+            let (rots, known) = if cfg.align {
+                let c = robust::calibrate(data, t);
+                notes.extend(c.note);
+                (c.rotations, c.swing_known)
             } else {
-                vec![align::IDENTITY; data.sites.len()]
+                (
+                    vec![align::IDENTITY; data.sites.len()],
+                    vec![false; data.sites.len()],
+                )
             };
             let mut x = t.x.clone();
             if cfg.align {
@@ -341,6 +348,7 @@ impl Prepared {
             }
             xa[i] = x;
             rotations[i] = rots;
+            swing_known[i] = known;
             loads[i] = robust::standing_load(data, t);
         }
         let reference_load = if let Some(init) = init {
@@ -455,6 +463,7 @@ impl Prepared {
             train,
             val,
             rotations,
+            swing_known,
             loads,
             reference_load,
             notes,

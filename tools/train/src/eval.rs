@@ -136,8 +136,12 @@ pub fn match_events(
 pub fn for_trial(model: &Model, data: &Data, t: &TrialData) -> anyhow::Result<Model> {
     let mut m = model.clone();
     if m.file_meta().align.is_some() {
-        let (rots, _) = crate::robust::calibrate(data, t);
-        m = m.with_calibration(rots, &format!("session calibration from {}", t.label()))?;
+        let c = crate::robust::calibrate(data, t);
+        m = m.with_calibration(
+            c.rotations,
+            Some(c.swing_known),
+            &format!("session calibration from {}", t.label()),
+        )?;
     }
     if m.file_meta().load.is_some()
         && let Some(l) = crate::robust::standing_load(data, t)

@@ -186,9 +186,13 @@ pub fn train_from_and_save(
                     align::mean_rotation(&v).unwrap_or(align::IDENTITY)
                 })
                 .collect();
+            let swing_known = (0..data.sites.len())
+                .map(|k| parts.train.iter().all(|&i| prep.swing_known[i][k]))
+                .collect();
             Some(AlignMeta {
                 rotations: per_site,
                 source: format!("mean of the {} training trials' calibrations", rots.len()),
+                swing_known: Some(swing_known),
             })
         } else {
             None

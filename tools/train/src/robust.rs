@@ -24,17 +24,32 @@ pub const TOE_ARM_N: f32 = 100.0;
 /// A toe-off is the toe force falling through this after being armed, N.
 pub const TOE_OFF_N: f32 = 50.0;
 
-/// Per-site rotations of one trial and a note when a site could not be calibrated (it keeps
-/// the identity: its raw axes).
-pub fn calibrate(data: &Data, t: &TrialData) -> (Vec<Rotation>, Option<String>) {
+/// The IMU calibration of one trial.
+#[derive(Debug, Clone)]
+pub struct TrialCalibration {
+    /// Per site (a site that could not be calibrated keeps the identity: its raw axes).
+    pub rotations: Vec<Rotation>,
+    /// Per site: whether the swing decided the axis sign ([`exo_predict::model::AlignMeta::swing_known`]).
+    pub swing_known: Vec<bool>,
+    /// Which sites could not be calibrated, and why.
+    pub note: Option<String>,
+}
+
+/// The per-site rotations of one trial.
+pub fn calibrate(data: &Data, t: &TrialData) -> TrialCalibration {
     let mut notes = Vec::new();
-    let rots = estimate_rows(&t.x, data.sites.len())
+    let mut swing_known = Vec::new();
+    let rotations = estimate_rows(&t.x, data.sites.len())
         .into_iter()
         .zip(&data.sites)
         .map(|(e, site)| match e {
-            Ok(e) => e.rotation,
+            Ok(e) => {
+                swing_known.push(e.sign_resolved);
+                e.rotation
+            }
             Err(e) => {
                 notes.push(format!("{site}: {e}"));
+                swing_known.push(false);
                 align::IDENTITY
             }
         })
@@ -46,7 +61,11 @@ pub fn calibrate(data: &Data, t: &TrialData) -> (Vec<Rotation>, Option<String>) 
             notes.join("; ")
         )
     });
-    (rots, note)
+    TrialCalibration {
+        rotations,
+        swing_known,
+        note,
+    }
 }
 
 pub use exo_predict::session::{estimate_rows, quiet_standing_load};

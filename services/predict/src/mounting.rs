@@ -1,0 +1,482 @@
+//! The mounting check: does each IMU still sit the way the running model expects?
+//!
+//! A format-2 model carries one sensor → segment rotation per site ([`crate::align`]): its
+//! training wearers' mean mounting, or a wearer's own calibration. The network is only right
+//! for inputs in that segment frame. A sensor strapped on upside down, turned round the leg, or
+//! slipped on its strap feeds it something else, and its predictions (and the assists timed
+//! from them) are then wrong without looking wrong. So the predictor watches, frame by frame,
+//! the two things that define the segment frame, in that frame:
+//!
+//! * **up**: the direction of the specific force averaged over the last second or so (an
+//!   exponential mean, τ = [`MountingConfig::gravity_tau_frames`]). Standing it is gravity;
+//!   walking, the shank swings about the vertical and its linear accelerations average out, so
+//!   the mean stays within a few tens of degrees of it. More than
+//!   [`MountingConfig::max_tilt_deg`] from the segment's `+z` → the site is **tilted**;
+//! * **forward swing**: the direction of the swing's asymmetry `Σ |ω_h|² ω_h` of the horizontal
+//!   angular velocity `ω_h` over the frames with motion (exponentially forgotten over
+//!   [`MountingConfig::swing_memory_frames`] of them), the statistic
+//!   [`crate::align::estimate`] decides the axis sign with (horizontal only: the yaw of a turn
+//!   would otherwise weight a turn's side steps up). Once it is decided (at least
+//!   [`MountingConfig::min_swing_frames`] motion frames, and `|Σ |ω_h|² ω_h|` at least
+//!   [`MountingConfig::sign_margin`] of `Σ |ω_h|³`), its direction more than
+//!   [`MountingConfig::max_heading_deg`] from `+x` for [`MountingConfig::reversed_frames`]
+//!   frames in a row → the site is **reversed** (a sensor strapped on back to front reads the
+//!   swing backwards: 180°; turned a quarter round the leg: 90°; a pivot turn can swing it past
+//!   the limit for a few tenths of a second, hence the run). An undecided asymmetry (standing;
+//!   a foot IMU, whose swing is nearly symmetric) says nothing and blocks nothing: a sensor
+//!   strapped on back to front is only found once the wearer has walked a few steps.
+//!
+//! The verdict is [`Mounting::Settling`] until the mean of up has seen
+//! [`MountingConfig::settle_frames`] frames since the start (or since a hole in the frames).
+//! Anything but [`Mounting::Ok`] makes the live predictor mark its prediction
+//! [`exo_shared::payload::flags::UNTRUSTED`], and the actuator never assists on such a
+//! prediction: the check fails toward "no assist". A model without an IMU calibration (format 1,
+//! raw sensor axes) has no expected mounting: the check always answers [`Mounting::Ok`].
+//!
+//! Allocation-free; a few dozen multiplications per site and frame.
+
+use crate::align::Rotation;
+use exo_shared::payload::{IMU_CHANNELS, MAX_IMUS};
+
+/// Settings of the mounting check. The defaults are chosen from what a mounting error looks
+/// like (an upside-down or reversed sensor is 180° off, a quarter turn 90°; a normal strapping
+/// is within ±20° of the mean) with room for the shank's own lean, not fitted to any dataset.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MountingConfig {
+    /// Time constant of the mean specific force, frames.
+    pub gravity_tau_frames: f32,
+    /// Frames of that mean before the first verdict.
+    pub settle_frames: u32,
+    /// The mean specific force may lean this far from the segment's up, degrees.
+    pub max_tilt_deg: f32,
+    /// Below this share of g the mean specific force has no direction (falling, a sensor
+    /// spinning): the site is [`Mounting::Tilted`].
+    pub min_gravity_share: f32,
+    /// A frame is in motion when `|ω| >` this, rad/s (as [`crate::align::AlignConfig`]).
+    pub motion_gyr: f32,
+    /// Memory of the swing asymmetry, motion frames.
+    pub swing_memory_frames: f32,
+    /// Fewest motion frames before the swing asymmetry is judged.
+    pub min_swing_frames: u32,
+    /// The asymmetry decides the forward direction when `|Σ |ω|² ω| >=` this share of
+    /// `Σ |ω|³` (as [`crate::align::AlignConfig::sign_margin`]).
+    pub sign_margin: f32,
+    /// The forward swing may turn this far from the segment's `+x` about the vertical, degrees …
+    pub max_heading_deg: f32,
+    /// … except for fewer than this many frames in a row.
+    pub reversed_frames: u32,
+}
+
+impl Default for MountingConfig {
+    fn default() -> Self {
+        let align = crate::align::AlignConfig::default();
+        Self {
+            gravity_tau_frames: 100.0,
+            settle_frames: 100,
+            max_tilt_deg: 45.0,
+            min_gravity_share: 0.5,
+            motion_gyr: align.motion_gyr as f32,
+            swing_memory_frames: 300.0,
+            min_swing_frames: 50,
+            sign_margin: align.sign_margin as f32,
+            max_heading_deg: 60.0,
+            reversed_frames: 30,
+        }
+    }
+}
+
+/// The verdict on one site, or on all of them (the worst).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Mounting {
+    /// As the model expects (or no expectation: a format-1 model).
+    Ok,
+    /// Not enough frames yet to tell.
+    Settling,
+    /// Up is this many degrees from the segment's `+z`.
+    Tilted { deg: f32 },
+    /// The forward swing is this many degrees from the segment's `+x` about the vertical.
+    Reversed { deg: f32 },
+}
+
+impl Mounting {
+    /// Whether a prediction from these inputs may cause an assist.
+    pub fn trusted(&self) -> bool {
+        matches!(self, Mounting::Ok)
+    }
+}
+
+impl std::fmt::Display for Mounting {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Mounting::Ok => write!(f, "as the model expects"),
+            Mounting::Settling => write!(f, "settling"),
+            Mounting::Tilted { deg } => write!(
+                f,
+                "tilted: its up is {deg:.0}° from the model's (upside down or slipped?)"
+            ),
+            Mounting::Reversed { deg } => write!(
+                f,
+                "reversed: its forward swing is {deg:.0}° from the model's (strapped on the \
+                 other way round?)"
+            ),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Site {
+    rotation: Rotation,
+    up: [f32; 3],
+    frames: u32,
+    skew: [f32; 2],
+    cube: f32,
+    motion: u32,
+    /// Frames in a row with the swing decided beyond the heading limit.
+    beyond: u32,
+    /// Whether the swing is judged (the model knows its sign).
+    judge_swing: bool,
+}
+
+impl Site {
+    fn new(rotation: Rotation, judge_swing: bool) -> Self {
+        Self {
+            rotation,
+            judge_swing,
+            up: [0.0; 3],
+            frames: 0,
+            skew: [0.0; 2],
+            cube: 0.0,
+            motion: 0,
+            beyond: 0,
+        }
+    }
+
+    fn update(&mut self, ch: &[f32], cfg: &MountingConfig) {
+        let r = &self.rotation;
+        let rot = |v: [f32; 3]| -> [f32; 3] {
+            std::array::from_fn(|i| r[i][0] * v[0] + r[i][1] * v[1] + r[i][2] * v[2])
+        };
+        let a = rot([ch[0], ch[1], ch[2]]);
+        let w = rot([ch[3], ch[4], ch[5]]);
+        // the mean starts as a plain average and becomes exponential after τ frames, so the
+        // first verdict does not lean towards the zero it started from
+        self.frames = self.frames.saturating_add(1);
+        let k = (1.0 / self.frames as f32).max(1.0 / cfg.gravity_tau_frames);
+        for (u, a) in self.up.iter_mut().zip(a) {
+            *u += k * (a - *u);
+        }
+        let wn = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt();
+        if wn > cfg.motion_gyr {
+            self.motion = self.motion.saturating_add(1);
+            let keep = 1.0 - 1.0 / cfg.swing_memory_frames;
+            let h2 = w[0] * w[0] + w[1] * w[1];
+            for (s, w) in self.skew.iter_mut().zip(w) {
+                *s = keep * *s + h2 * w;
+            }
+            self.cube = keep * self.cube + h2 * h2.sqrt();
+        }
+        self.beyond = match self.heading(cfg) {
+            Some(deg) if !at_most(deg, cfg.max_heading_deg) => self.beyond.saturating_add(1),
+            _ => 0,
+        };
+    }
+
+    /// The decided forward swing's angle from `+x` about the vertical, degrees.
+    fn heading(&self, cfg: &MountingConfig) -> Option<f32> {
+        let [sx, sy] = self.skew;
+        let decided = self.judge_swing
+            && self.motion >= cfg.min_swing_frames
+            && self.cube > 0.0
+            && (sx * sx + sy * sy).sqrt() >= cfg.sign_margin * self.cube;
+        decided.then(|| sy.atan2(sx).abs().to_degrees())
+    }
+
+    fn verdict(&self, cfg: &MountingConfig) -> Mounting {
+        if self.frames < cfg.settle_frames {
+            return Mounting::Settling;
+        }
+        let [x, y, z] = self.up;
+        let norm = (x * x + y * y + z * z).sqrt();
+        let tilt = (z / norm.max(f32::MIN_POSITIVE))
+            .clamp(-1.0, 1.0)
+            .acos()
+            .to_degrees();
+        if !at_most(cfg.min_gravity_share * crate::align::GRAVITY as f32, norm)
+            || !at_most(tilt, cfg.max_tilt_deg)
+        {
+            return Mounting::Tilted { deg: tilt };
+        }
+        match self.heading(cfg) {
+            Some(deg) if self.beyond >= cfg.reversed_frames => Mounting::Reversed { deg },
+            _ => Mounting::Ok,
+        }
+    }
+}
+
+/// `v <= limit`, false for NaN (a sensor reading NaN is not trusted).
+fn at_most(v: f32, limit: f32) -> bool {
+    v <= limit
+}
+
+/// The mounting check of one model's IMU sites: see the module docs.
+#[derive(Debug, Clone)]
+pub struct MountingCheck {
+    cfg: MountingConfig,
+    sites: [Option<Site>; MAX_IMUS],
+    n: usize,
+    verdict: Mounting,
+}
+
+impl MountingCheck {
+    /// The check of `model`'s sites against its IMU calibration (none for a format-1 model).
+    pub fn of_model(model: &crate::model::Model, cfg: MountingConfig) -> Self {
+        let align = model.file_meta().align.as_ref();
+        Self::new(
+            align.map(|a| a.rotations.as_slice()),
+            align.and_then(|a| a.swing_known.as_deref()),
+            cfg,
+        )
+    }
+
+    /// The check of sites mounted as `rotations` says (one per site, input order); `None`: the
+    /// model has no IMU calibration and nothing is checked. `swing_known`: per site, whether
+    /// the forward swing is judged too (`None`: every site).
+    pub fn new(
+        rotations: Option<&[Rotation]>,
+        swing_known: Option<&[bool]>,
+        cfg: MountingConfig,
+    ) -> Self {
+        let mut sites = [None; MAX_IMUS];
+        let mut n = 0;
+        if let Some(rs) = rotations {
+            for (k, (s, r)) in sites.iter_mut().zip(rs).enumerate() {
+                let judge = swing_known.is_none_or(|j| j.get(k).copied().unwrap_or(false));
+                *s = Some(Site::new(*r, judge));
+                n += 1;
+            }
+        }
+        Self {
+            cfg,
+            sites,
+            n,
+            verdict: if n == 0 {
+                Mounting::Ok
+            } else {
+                Mounting::Settling
+            },
+        }
+    }
+
+    /// Whether anything is checked (the model has an IMU calibration).
+    pub fn active(&self) -> bool {
+        self.n > 0
+    }
+
+    /// Takes one frame's input row (`6 × sites` channels, sensor axes, m/s² and rad/s) and
+    /// returns the verdict on all sites: the first site not [`Mounting::Ok`], else `Ok`.
+    pub fn update(&mut self, row: &[f32]) -> Mounting {
+        if self.n == 0 {
+            return Mounting::Ok;
+        }
+        let mut verdict = Mounting::Ok;
+        for (site, ch) in self.sites[..self.n]
+            .iter_mut()
+            .flatten()
+            .zip(row.chunks_exact(IMU_CHANNELS))
+        {
+            site.update(ch, &self.cfg);
+            if verdict == Mounting::Ok {
+                verdict = site.verdict(&self.cfg);
+            }
+        }
+        self.verdict = verdict;
+        verdict
+    }
+
+    /// The verdict on `site` after the last frame.
+    pub fn site(&self, site: usize) -> Option<Mounting> {
+        self.sites.get(site)?.as_ref().map(|s| s.verdict(&self.cfg))
+    }
+
+    /// The verdict after the last frame.
+    pub fn verdict(&self) -> Mounting {
+        self.verdict
+    }
+
+    /// Forgets what was seen (a hole in the frames: the sensors may have been re-strapped).
+    pub fn reset(&mut self) {
+        for s in self.sites.iter_mut().flatten() {
+            *s = Site::new(s.rotation, s.judge_swing);
+        }
+        if self.n > 0 {
+            self.verdict = Mounting::Settling;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::align::{IDENTITY, axis_angle, testing::walk};
+
+    /// `frames` (segment frame) as a sensor mounted with `segment → sensor` rotation `m` reads
+    /// them.
+    fn as_mounted(frames: &[[f32; 6]], m: &Rotation) -> Vec<[f32; 6]> {
+        frames
+            .iter()
+            .map(|f| {
+                let mut s = *f;
+                crate::align::rotate_site(m, &mut s);
+                s
+            })
+            .collect()
+    }
+
+    fn run(check: &mut MountingCheck, frames: &[[f32; 6]]) -> Vec<Mounting> {
+        frames.iter().map(|f| check.update(f)).collect()
+    }
+
+    fn check() -> MountingCheck {
+        MountingCheck::new(Some(&[IDENTITY]), None, MountingConfig::default())
+    }
+
+    #[test]
+    fn a_sensor_mounted_as_the_model_expects_passes_after_settling() {
+        let v = run(&mut check(), &walk(1500));
+        assert!(v[..99].iter().all(|m| *m == Mounting::Settling));
+        assert!(v[99..].iter().all(Mounting::trusted), "{:?}", v.last());
+    }
+
+    #[test]
+    fn a_normal_strapping_error_of_25_degrees_passes() {
+        for axis in [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]] {
+            let m = axis_angle(axis, 25f64.to_radians());
+            let v = run(&mut check(), &as_mounted(&walk(1500), &m));
+            assert!(
+                v[99..].iter().all(Mounting::trusted),
+                "{axis:?}: {:?}",
+                v.last()
+            );
+        }
+    }
+
+    #[test]
+    fn a_sensor_upside_down_is_tilted_from_its_first_verdict() {
+        // upside down: rotated 180° about the swing axis (up and forward both turn)
+        let m = axis_angle([0.0, 1.0, 0.0], std::f64::consts::PI);
+        let v = run(&mut check(), &as_mounted(&walk(1500), &m));
+        assert!(
+            v[99..]
+                .iter()
+                .all(|m| matches!(m, Mounting::Tilted { deg } if *deg > 150.0)),
+            "{:?}",
+            &v[99..110]
+        );
+    }
+
+    #[test]
+    fn a_sensor_strapped_back_to_front_is_reversed_once_the_swing_tells() {
+        // turned 180° about the vertical: gravity agrees, the swing reads backwards
+        let m = axis_angle([0.0, 0.0, 1.0], std::f64::consts::PI);
+        let v = run(&mut check(), &as_mounted(&walk(1500), &m));
+        // standing (the first 2 s of `walk`): nothing tells yet
+        assert!(v[100..200].iter().all(Mounting::trusted));
+        // within the first strides of walking it is reversed, and it stays so
+        let first = v
+            .iter()
+            .position(|m| matches!(m, Mounting::Reversed { .. }));
+        let first = first.expect("the reversed swing was never found");
+        assert!(first < 200 + 150, "found only at frame {first}");
+        assert!(
+            v[first..]
+                .iter()
+                .all(|m| matches!(m, Mounting::Reversed { deg } if *deg > 170.0))
+        );
+    }
+
+    #[test]
+    fn a_site_whose_swing_sign_the_model_does_not_know_is_checked_for_gravity_only() {
+        let back = axis_angle([0.0, 0.0, 1.0], std::f64::consts::PI);
+        let upside = axis_angle([0.0, 1.0, 0.0], std::f64::consts::PI);
+        let cfg = MountingConfig::default();
+        let mut c = MountingCheck::new(Some(&[IDENTITY]), Some(&[false]), cfg);
+        assert!(
+            run(&mut c, &as_mounted(&walk(1500), &back))[99..]
+                .iter()
+                .all(Mounting::trusted)
+        );
+        let mut c = MountingCheck::new(Some(&[IDENTITY]), Some(&[false]), cfg);
+        let v = run(&mut c, &as_mounted(&walk(1500), &upside));
+        assert!(matches!(v.last(), Some(Mounting::Tilted { .. })));
+    }
+
+    #[test]
+    fn a_quarter_turn_round_the_leg_is_reversed() {
+        let m = axis_angle([0.0, 0.0, 1.0], std::f64::consts::FRAC_PI_2);
+        let v = run(&mut check(), &as_mounted(&walk(1500), &m));
+        assert!(matches!(v.last(), Some(Mounting::Reversed { deg }) if *deg > 80.0));
+    }
+
+    #[test]
+    fn a_calibration_that_matches_the_mounting_makes_it_pass() {
+        // the same upside-down sensor, with the model calibrated to it (rotation = mᵀ)
+        let m = axis_angle([0.0, 1.0, 0.0], std::f64::consts::PI);
+        let back = axis_angle([0.0, 1.0, 0.0], -std::f64::consts::PI);
+        let mut c = MountingCheck::new(Some(&[back]), None, MountingConfig::default());
+        let v = run(&mut c, &as_mounted(&walk(1500), &m));
+        assert!(v[99..].iter().all(Mounting::trusted), "{:?}", v.last());
+    }
+
+    #[test]
+    fn every_site_is_checked_and_the_first_bad_one_is_reported() {
+        let up_down = axis_angle([0.0, 1.0, 0.0], std::f64::consts::PI);
+        let good = walk(600);
+        let bad = as_mounted(&good, &up_down);
+        let mut c =
+            MountingCheck::new(Some(&[IDENTITY, IDENTITY]), None, MountingConfig::default());
+        let mut last = Mounting::Settling;
+        for (g, b) in good.iter().zip(&bad) {
+            let mut row = [0f32; 12];
+            row[..6].copy_from_slice(g);
+            row[6..].copy_from_slice(b);
+            last = c.update(&row);
+        }
+        assert!(matches!(last, Mounting::Tilted { .. }), "{last:?}");
+        assert_eq!(c.site(0), Some(Mounting::Ok));
+        assert!(matches!(c.site(1), Some(Mounting::Tilted { .. })));
+    }
+
+    #[test]
+    fn a_sensor_turned_over_mid_run_is_caught_within_two_seconds_and_reset_starts_over() {
+        let good = walk(1000);
+        let m = axis_angle([0.0, 1.0, 0.0], std::f64::consts::PI);
+        let mut c = check();
+        run(&mut c, &good);
+        assert!(c.verdict().trusted());
+        let v = run(&mut c, &as_mounted(&good, &m));
+        let caught = v.iter().position(|m| !m.trusted()).expect("never caught");
+        assert!(caught < 200, "caught after {caught} frames");
+        c.reset();
+        assert_eq!(c.verdict(), Mounting::Settling);
+        assert_eq!(c.update(&good[0]), Mounting::Settling);
+    }
+
+    #[test]
+    fn a_model_without_calibration_checks_nothing() {
+        let mut c = MountingCheck::new(None, None, MountingConfig::default());
+        assert!(!c.active());
+        let m = axis_angle([0.0, 1.0, 0.0], std::f64::consts::PI);
+        let v = run(&mut c, &as_mounted(&walk(300), &m));
+        assert!(v.iter().all(Mounting::trusted));
+    }
+
+    #[test]
+    fn a_falling_or_zero_reading_sensor_is_not_trusted() {
+        let v = run(&mut check(), &vec![[0.0; 6]; 200]);
+        assert!(
+            matches!(v.last(), Some(Mounting::Tilted { .. })),
+            "{:?}",
+            v.last()
+        );
+    }
+}
