@@ -71,7 +71,8 @@ pub fn stop_cause_name(cause: u32) -> &'static str {
 /// The [`stop_cause`] of a STOP the scheduler asks for with a [`safe_reason`].
 pub fn stop_cause_of(reason: u32) -> u32 {
     match reason {
-        safe_reason::WATCHDOG => stop_cause::WATCHDOG,
+        // the board learns only that the host has no usable prediction
+        safe_reason::WATCHDOG | safe_reason::UNTRUSTED => stop_cause::WATCHDOG,
         safe_reason::ESTOP => stop_cause::ESTOP,
         safe_reason::SHUTDOWN => stop_cause::SHUTDOWN,
         safe_reason::BOARD => stop_cause::BOARD,

@@ -23,6 +23,10 @@
 //!   no assist);
 //! * a prediction older than `max_prediction_age_ms` on arrival (now − `t_frame_ns`) never causes
 //!   an assist (`DROPPED`, [`drop_reason::STALE`]) and does not feed the watchdog;
+//! * a fresh prediction marked [`flags::UNTRUSTED`] (its predictor's mounting check: an IMU
+//!   does not sit the way the model expects) never causes an assist: an assisting actuator
+//!   cancels its pending sends and stops ([`safe_reason::UNTRUSTED`]), a safe one starts
+//!   counting `resume_after` again. It does prove the predictor alive (no watchdog);
 //! * a swing onset of a foot (`events & event::swing_onset(foot)`) asks for the motor to start at
 //!   `t_target_ns`; the send is planned `t_dr` earlier. If that time has passed, the command goes
 //!   out at once flagged [`flags::LATE`], unless it is more than `late_tolerance_ms` late: then
@@ -57,7 +61,19 @@ pub mod safe_reason {
     pub const SHUTDOWN: u32 = 4;
     /// The board reported a fault or a reset (assisting resumes once it is ready again).
     pub const BOARD: u32 = 5;
-    pub const NAMES: [&str; 6] = ["?", "startup", "watchdog", "e-stop", "shutdown", "board"];
+    /// The predictor does not trust its inputs ([`flags::UNTRUSTED`]: an IMU does not sit the
+    /// way its model expects). Assisting resumes after `resume_after` trusted fresh
+    /// predictions.
+    pub const UNTRUSTED: u32 = 6;
+    pub const NAMES: [&str; 7] = [
+        "?",
+        "startup",
+        "watchdog",
+        "e-stop",
+        "shutdown",
+        "board",
+        "untrusted",
+    ];
 }
 
 /// What keeps the actuator in its safe state besides missing fresh predictions: while any bit
@@ -149,6 +165,8 @@ pub struct Counters {
     /// Of the accepted predictions, those made from a frame with held IMU values
     /// ([`flags::GAP`]).
     pub gap: u64,
+    /// Of the accepted fresh predictions, those the predictor marked [`flags::UNTRUSTED`].
+    pub untrusted: u64,
     /// Swing-onset events seen on accepted predictions.
     pub swing_onsets: u64,
     /// Assists planned for later.
@@ -160,7 +178,7 @@ pub struct Counters {
     /// Assists dropped, by reason ([`drop_reason`], [`extra_drop_reason`]).
     pub dropped: [u64; 7],
     /// Safe-state entries, by [`safe_reason`].
-    pub safe_entries: [u64; 6],
+    pub safe_entries: [u64; 7],
     /// Predictions from a frame stamped after their arrival (a clock or predictor bug).
     pub future: u64,
     /// Times the safe state was left.
@@ -435,7 +453,19 @@ impl Scheduler {
             self.counters.future += 1;
         }
         let fresh = !gap && !future && now_ns - p.t_frame_ns <= self.max_age_ns;
-        if fresh {
+        // A fresh prediction whose inputs the predictor does not trust (an IMU strapped on
+        // wrong) proves the predictor alive but must not assist: STOP, safe state until
+        // trusted predictions come again.
+        let untrusted = fresh && p.flags & flags::UNTRUSTED != 0;
+        if untrusted {
+            self.counters.untrusted += 1;
+            self.last_fresh_ns = now_ns;
+            match self.mode {
+                Mode::Active => self.enter_safe(now_ns, safe_reason::UNTRUSTED, false, emit),
+                Mode::Safe { reason, .. } => self.mode = Mode::Safe { reason, fresh: 0 },
+                Mode::Latched { .. } => {}
+            }
+        } else if fresh {
             self.last_fresh_ns = now_ns;
             if let Mode::Safe { reason, fresh } = self.mode {
                 // While inhibited, fresh predictions do not count towards resuming.
@@ -480,7 +510,7 @@ impl Scheduler {
             let side = foot as u32;
             if !fresh {
                 self.drop(now_ns, drop_reason::STALE, side, p.frame_index, emit);
-            } else if self.mode != Mode::Active {
+            } else if untrusted || self.mode != Mode::Active {
                 self.drop(now_ns, drop_reason::SAFE_STATE, side, p.frame_index, emit);
             } else {
                 self.plan(now_ns, p, foot, emit);
@@ -883,6 +913,55 @@ mod tests {
         let acted = events(&a, actuator_event::ACTED);
         assert_eq!(acted.len(), 1);
         assert_eq!(acted[0].status & acted::FRESH, 0);
+    }
+
+    #[test]
+    fn an_untrusted_prediction_stops_the_assisting_and_never_causes_an_assist() {
+        // its predictor's mounting check: an IMU strapped on wrong
+        let (mut s, mut sink, k) = active(&cfg());
+        // a trusted onset plans an assist for later …
+        let p = pred(k, event::SWING_ONSET_LEFT);
+        s.on_prediction(arrival(&p), &p, &mut sink.f());
+        assert!(assists(&sink.take()).is_empty());
+        // … the next prediction is untrusted (with an onset of its own): the plan is cancelled
+        let mut q = pred(k + 1, event::SWING_ONSET_RIGHT);
+        q.flags |= flags::UNTRUSTED;
+        s.on_prediction(arrival(&q), &q, &mut sink.f());
+        s.poll(q.t_target_ns, &mut sink.f());
+        let a = sink.take();
+        assert!(assists(&a).is_empty(), "{a:?}");
+        assert_eq!(stops(&a), vec![safe_reason::UNTRUSTED]);
+        let d = events(&a, actuator_event::DROPPED);
+        assert_eq!(d.len(), 2, "{d:?}");
+        assert!(d.iter().all(|e| e.status == drop_reason::SAFE_STATE));
+        assert_eq!(s.counters().untrusted, 1);
+        assert_eq!(
+            s.counters().safe_entries[safe_reason::UNTRUSTED as usize],
+            1
+        );
+        // resuming needs `resume_after` trusted predictions in a row: an untrusted one among
+        // them starts the count again
+        let resume = u64::from(cfg().resume_after);
+        let mut i = k + 2;
+        for _ in 0..resume - 1 {
+            let p = pred(i, 0);
+            s.on_prediction(arrival(&p), &p, &mut sink.f());
+            i += 1;
+        }
+        let mut u = pred(i, 0);
+        u.flags |= flags::UNTRUSTED;
+        s.on_prediction(arrival(&u), &u, &mut sink.f());
+        i += 1;
+        assert_ne!(s.state(), State::Active);
+        for _ in 0..resume {
+            assert_ne!(s.state(), State::Active);
+            let p = pred(i, 0);
+            s.on_prediction(arrival(&p), &p, &mut sink.f());
+            i += 1;
+        }
+        assert_eq!(s.state(), State::Active);
+        // the untrusted predictions kept the watchdog quiet: no second safe-state entry
+        assert_eq!(s.counters().safe_entries[safe_reason::WATCHDOG as usize], 0);
     }
 
     #[test]
