@@ -670,6 +670,7 @@ mod tests {
             events_measured: em,
             events_predicted: ep,
             switch: None,
+            mounting: vec![exo_predict::mounting::Mounting::Ok; len],
         }
     }
 

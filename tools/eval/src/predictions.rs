@@ -18,7 +18,10 @@
 //! `toe-off`, `swing`), `swing_onset_<foot>` and `heel_strike_<foot>` (1 in the frame the gait
 //! tracker on the predicted force fires that event, else 0), and the same three from the same
 //! tracker settings on the measured force (`measured_phase_<foot>`, `measured_swing_onset_<foot>`,
-//! `measured_heel_strike_<foot>`) so timing can be scored without re-implementing the tracker.
+//! `measured_heel_strike_<foot>`) so timing can be scored without re-implementing the tracker,
+//! and last `mounting`: the live predictor's mounting check when the prediction was made
+//! (`ok`, `settling`, `tilted`, `reversed`; anything but `ok` and the actuator would not have
+//! assisted on that prediction, see `exo_predict::mounting`).
 //!
 //! One file for all trials (the `subject` and `trial` columns tell them apart: one
 //! `pd.read_csv`, then `groupby`), in dataset order.
@@ -28,6 +31,7 @@ use std::path::{Path, PathBuf};
 
 use exo_predict::gait::{GaitConfig, heel_strike_event};
 use exo_predict::model::Model;
+use exo_predict::mounting::Mounting;
 use exo_shared::dataset::read_dataset;
 use exo_shared::payload::{FEET, event, phase, side};
 use serde::Serialize;
@@ -103,7 +107,17 @@ pub fn columns(cells: &[String]) -> Vec<String> {
             c.push(format!("{prefix}heel_strike_{foot}"));
         }
     }
+    c.push("mounting".into());
     c
+}
+
+fn mounting_name(m: &Mounting) -> &'static str {
+    match m {
+        Mounting::Ok => "ok",
+        Mounting::Settling => "settling",
+        Mounting::Tilted { .. } => "tilted",
+        Mounting::Reversed { .. } => "reversed",
+    }
 }
 
 fn phase_name(p: u32) -> &'static str {
@@ -154,6 +168,7 @@ pub fn write_rows(w: &mut impl Write, run: &TrialRun) -> std::io::Result<()> {
                 let _ = write!(line, ",{}", (events & heel_strike_event(foot) != 0) as u8);
             }
         }
+        let _ = write!(line, ",{}", run.mounting.get(i).map_or("", mounting_name));
         line.push('\n');
         w.write_all(line.as_bytes())?;
     }
@@ -296,7 +311,8 @@ mod tests {
         );
         assert!(c.contains(&"swing_onset_right".to_string()));
         assert!(c.contains(&"measured_heel_strike_left".to_string()));
-        assert_eq!(c.len(), 9 + 2 * 6);
+        assert_eq!(c.len(), 9 + 2 * 6 + 1);
+        assert_eq!(c.last().map(String::as_str), Some("mounting"));
     }
 
     #[test]

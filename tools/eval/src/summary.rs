@@ -321,6 +321,7 @@ mod tests {
             events_measured: vec![0; frames],
             events_predicted: vec![0; frames],
             switch: None,
+            mounting: Vec::new(),
         }
     }
 

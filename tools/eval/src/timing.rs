@@ -467,6 +467,7 @@ mod tests {
             events_measured: events,
             events_predicted: predicted,
             switch: Some(switch),
+            mounting: Vec::new(),
         };
         let tt = trial_timing(&run);
         let d = switch_diffs([&tt]);
@@ -585,6 +586,7 @@ mod tests {
             events_measured: events,
             events_predicted: predicted,
             switch: Some(switch),
+            mounting: Vec::new(),
         };
         let tt = trial_timing(&run);
         assert_eq!(tt.onsets.len(), onsets.len());

@@ -6,6 +6,7 @@
 
 use exo_predict::gait::{GaitConfig, GaitTracker};
 use exo_predict::model::Model;
+use exo_predict::mounting::Mounting;
 use exo_predict::step::PredictionStep;
 use exo_shared::payload::{FEET, MAX_CELLS};
 use exo_train::trials::{Data, TrialData};
@@ -45,6 +46,9 @@ pub struct TrialRun {
     pub events_predicted: Vec<u32>,
     /// The trial's `assist_switch` column over the same frames.
     pub switch: Option<Vec<u8>>,
+    /// The live predictor's mounting check when it made each frame's prediction (anything but
+    /// `Ok`: the actuator would not have assisted on it).
+    pub mounting: Vec<Mounting>,
 }
 
 impl TrialRun {
@@ -140,6 +144,7 @@ pub fn run_trial(
         events_measured: Vec::with_capacity(frames),
         events_predicted: Vec::with_capacity(frames),
         switch: input.switch.map(|_| Vec::with_capacity(frames)),
+        mounting: Vec::with_capacity(frames),
     };
     let mut step = PredictionStep::new(model.clone(), gait)?;
     let mut gait_m = GaitTracker::new(gait)?;
@@ -173,6 +178,7 @@ pub fn run_trial(
         run.made_at.push(e);
         run.events_measured.push(em);
         run.events_predicted.push(ep);
+        run.mounting.push(p.mounting);
         if let (Some(dst), Some(src)) = (run.switch.as_mut(), input.switch) {
             dst.push(src[target]);
         }

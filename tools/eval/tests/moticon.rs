@@ -85,4 +85,22 @@ fn moticon_exports_import_train_predict_and_evaluate() {
         }
     }
     assert_eq!(csv.lines().count() - 1, scored, "one row per scored frame");
+    // real walking with the insole's foot IMU does not trip the predictor's mounting check:
+    // past its first second every prediction would have been acted on
+    let col = header.split(',').position(|h| h == "mounting").unwrap();
+    let verdicts: Vec<&str> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(col).unwrap())
+        .collect();
+    let ok = verdicts.iter().filter(|v| **v == "ok").count();
+    assert!(
+        verdicts.iter().all(|v| *v == "ok" || *v == "settling") && ok > scored / 2,
+        "{ok} of {scored} ok: {:?}",
+        verdicts.iter().find(|v| **v != "ok" && **v != "settling")
+    );
+    // the foot IMUs' swing sign is recorded with the model's calibration
+    let m = exo_predict::model::Model::load(models.join("trials-fold001.safetensors")).unwrap();
+    let known = m.file_meta().align.as_ref().unwrap().swing_known.clone();
+    assert_eq!(known.map(|k| k.len()), Some(2));
 }
