@@ -370,6 +370,11 @@ fn main_job_prints_a_summary_with_predictions_and_assists() {
         cal["force_calibrated"]["scored"].as_u64().unwrap() > 1000,
         "the calibrated model's predictions were acted on: {cal}"
     );
+    // a normal strapping passes the predictor's mounting check: only the first second after
+    // the start (the check settling) is held
+    let m = &summary["mounting"];
+    let held = m["untrusted_predictions"].as_u64().unwrap();
+    assert!(held > 0 && held <= 150, "{m}");
     // Regression: every run left its prefix's iceoryx2 node counter segment in /dev/shm.
     let left = exo_tests::bus_files(&prefix);
     assert!(left.is_empty(), "the main job left bus files: {left:?}");
@@ -454,6 +459,21 @@ fn a_sensor_strapped_upside_down_is_calibrated_away_live() {
         "the upside-down sensor was found turned by {turn} deg"
     );
     assert_eq!(first["forced"].as_bool(), Some(true), "{first}");
+    // until then the predictor's mounting check held every assist: the upside-down sensor's
+    // wrong predictions never reached the motors
+    let held = summary["mounting"]["untrusted_predictions"]
+        .as_u64()
+        .unwrap();
+    assert!(held > 500, "{}", summary["mounting"]);
+    assert_eq!(
+        summary["assists_before_calibration"].as_u64(),
+        Some(0),
+        "assists were sent on the upside-down sensor's predictions\n{log}"
+    );
+    assert!(
+        summary["counts"]["commands"].as_u64().unwrap() > 0,
+        "{summary}"
+    );
     // the error of the calibrated model's predictions, and of the ones before it
     let all = &summary["force"];
     let cal = &summary["calibration"]["force_calibrated"];

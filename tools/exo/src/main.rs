@@ -85,6 +85,12 @@ struct Live {
     restarts: u64,
     /// Model ids of the live calibrations swapped in (kept when the calibrator is gone).
     calibrated_ids: Vec<u64>,
+    /// Active predictions seen, and of those marked untrusted by the predictor's mounting
+    /// check (no assist on them).
+    active: u64,
+    untrusted: u64,
+    /// Assist commands seen while the acted-on model was not a live calibration.
+    assists_uncalibrated: u64,
 }
 
 fn run(args: Args) -> anyhow::Result<()> {
@@ -284,6 +290,8 @@ fn drain(
             live.last_active_frame = Some(p.frame_index);
             live.horizon = p.horizon;
             live.model_id = p.model_id;
+            live.active += 1;
+            live.untrusted += u64::from(p.flags & flags::UNTRUSTED != 0);
             acc.prediction(p);
             if live.calibrated_ids.contains(&p.model_id) {
                 acc_cal.prediction(p);
@@ -294,6 +302,9 @@ fn drain(
         chain.command(c);
         if (c.side as usize) < FEET {
             live.assists[c.side as usize] += 1;
+        }
+        if !live.calibrated_ids.contains(&live.model_id) {
+            live.assists_uncalibrated += 1;
         }
     })?;
     obs.events.drain(|e| {
@@ -560,6 +571,11 @@ fn summary(
     );
     let _ = writeln!(
         w,
+        "mounting check  {} of {} acted-on predictions held (an IMU not as the model expects, or settling after a start: no assist on them)",
+        live.untrusted, live.active
+    );
+    let _ = writeln!(
+        w,
         "force error     MAE {} over {} cell values   (paper: 33.9 N without, 40.3 N with the exoskeleton)",
         opt(force.mae_n, "N", 1),
         force.scored
@@ -643,6 +659,11 @@ fn summary(
         "horizon_frames": live.horizon,
         "model_id": format!("{:016x}", live.model_id),
         "force": force,
+        "mounting": {
+            "untrusted_predictions": live.untrusted,
+            "predictions": live.active,
+        },
+        "assists_before_calibration": live.assists_uncalibrated,
         "timing": timing,
         "latency": hops,
         "recommended_horizon_frames": rec,
