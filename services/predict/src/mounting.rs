@@ -27,7 +27,7 @@
 //!   strapped on back to front is only found once the wearer has walked a few steps.
 //!
 //! The verdict is [`Mounting::Settling`] until the mean of up has seen
-//! [`MountingConfig::settle_frames`] frames since the start (or since a hole in the frames).
+//! [`MountingConfig::settle_frames`] frames since the start.
 //! Anything but [`Mounting::Ok`] makes the live predictor mark its prediction
 //! [`exo_shared::payload::flags::UNTRUSTED`], and the actuator never assists on such a
 //! prediction: the check fails toward "no assist". A model without an IMU calibration (format 1,
@@ -303,7 +303,7 @@ impl MountingCheck {
         self.verdict
     }
 
-    /// Forgets what was seen (a hole in the frames: the sensors may have been re-strapped).
+    /// Forgets what was seen (the sensors were strapped on again).
     pub fn reset(&mut self) {
         for s in self.sites.iter_mut().flatten() {
             *s = Site::new(s.rotation, s.judge_swing);

@@ -80,12 +80,12 @@ impl PredictionStep {
         self.mounting.verdict()
     }
 
-    /// Forgets the window, the gait state and the mounting check (a hole in the frames, a new
-    /// trial).
+    /// Forgets the window and the gait state (a hole in the frames, a new trial). The
+    /// mounting check goes on: the sensors are the same (had one been re-strapped in the hole,
+    /// its mean follows within a second, as for a sensor that slips while walking).
     pub fn reset(&mut self) {
         self.predictor.reset();
         self.gait.reset();
-        self.mounting.reset();
     }
 
     /// Takes one frame of input channels in model order. Once the window is full, predicts,
@@ -586,6 +586,25 @@ mod tests {
             );
             let held = flagged.iter().filter(|(_, u)| *u).count() as u64;
             assert_eq!(s.stats().untrusted, held);
+            // a hole in the frames restarts the window, not the check: no second settling
+            let mut after = Vec::new();
+            for k in 700..720u64 {
+                let mut f = Frame::zeroed();
+                f.index = k;
+                f.t_frame_ns = k * FRAME_PERIOD_NS;
+                f.imu[0] = walk[k as usize - 200];
+                f.imu[1] = walk[k as usize - 200];
+                if upside_down {
+                    crate::align::rotate_site(&turn, &mut f.imu[1]);
+                }
+                clock.set(f.t_frame_ns + 1_000_000);
+                let mut p = Prediction::zeroed();
+                if s.on_frame(&clock, &f, &mut p).unwrap() {
+                    after.push(p.flags & flags::UNTRUSTED != 0);
+                }
+            }
+            assert_eq!(s.stats().resets, 1);
+            assert!(!after.is_empty() && after.iter().all(|u| *u == want_held_after));
         }
     }
 

@@ -7,7 +7,8 @@
 //!
 //! * `per frame`: one [`exo_predict::step::PredictionStep::step`], the very step `exo-predict`
 //!   runs for every frame (`push_frame` + `predict`: the input projection of the new frame, n
-//!   recurrent steps, the FC layers; then the scatter into force slots and the gait update);
+//!   recurrent steps, the FC layers; then the scatter into force slots, the gait update and
+//!   the mounting check: the model carries an IMU calibration, as the bundled one does);
 //! * `predict`: the n recurrent steps + FC alone;
 //! * `whole window`: `reset` + n × `push_frame` + `predict`, the full forward pass over an
 //!   n-frame window from scratch, which is what the paper's PyTorch model computed each time.
@@ -79,7 +80,13 @@ fn time_batches(plan: &Plan, mut f: impl FnMut()) -> f64 {
 
 /// Times one n.
 pub fn measure(n: usize, plan: &Plan) -> Result<Row, BenchError> {
-    let model = random_model(n, 20, 2, 32, &[16], 11 + n as u64);
+    // calibrated like the bundled model, so the per-frame step includes the mounting check
+    let model = random_model(n, 20, 2, 32, &[16], 11 + n as u64)
+        .with_calibration(vec![exo_predict::align::IDENTITY; 2], None, "bench")
+        .map_err(|e| BenchError::Failed {
+            what: format!("Table 1, n = {n}"),
+            detail: e.to_string(),
+        })?;
     let mut p = Predictor::new(&model);
     let frames: Vec<Vec<f32>> = (0..64)
         .map(|k| {
