@@ -56,6 +56,26 @@ fn corrupt_model_file_is_a_clear_error() {
     remove_bus_files(&prefix);
 }
 
+#[test]
+fn bad_mounting_check_settings_are_a_clear_error() {
+    let dir = temp_dir("badmounting");
+    let prefix = unique_prefix();
+    let p = dir.join("mounting.toml");
+    for (text, want) in [
+        (
+            "max_tilt_deg = 400.0\n",
+            "mounting.max_tilt_deg = 400: expected in (0, 180]",
+        ),
+        ("max_tilt = 30.0\n", "unknown field `max_tilt`"),
+    ] {
+        std::fs::write(&p, text).unwrap();
+        let (ok, out) = run("exo-predict", &["--mounting", p.to_str().unwrap()], &prefix);
+        assert!(!ok);
+        assert!(out.contains("mounting.toml") && out.contains(want), "{out}");
+    }
+    remove_bus_files(&prefix);
+}
+
 /// Regression: when a service of the main job's pipeline could not start, `exo` exited with
 /// the error but left its observers' node file on the bus in /dev/shm.
 #[test]

@@ -14,6 +14,7 @@ use bytemuck::Zeroable;
 use clap::{Parser, ValueEnum};
 use exo_predict::gait::GaitConfig;
 use exo_predict::model::Model;
+use exo_predict::mounting::MountingConfig;
 use exo_predict::step::{FrameError, FrameStep, Identity, check_fit};
 use exo_shared::bus::{BusError, Pub, Sub};
 use exo_shared::payload::{Control, Frame, MAX_IMUS, Prediction, role};
@@ -45,6 +46,12 @@ struct Args {
     /// paper's 50 N toe threshold.
     #[arg(long)]
     gait: Option<PathBuf>,
+
+    /// Mounting check settings (TOML with the fields of `exo_predict::mounting::MountingConfig`,
+    /// e.g. `max_tilt_deg = 45.0`, `max_heading_deg = 60.0`, `enabled = false`). Default: on,
+    /// 45° / 60°, for a model with an IMU calibration
+    #[arg(long, value_name = "FILE")]
+    mounting: Option<PathBuf>,
     /// Number of IMUs in the frames (the model must not need more).
     #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=MAX_IMUS as i64))]
     imus: u32,
@@ -77,6 +84,17 @@ fn load_model(path: Option<&PathBuf>) -> anyhow::Result<Model> {
                 .map_err(|e| anyhow::anyhow!("the bundled model is invalid: {e}"))
         }
     }
+}
+
+fn load_mounting(path: Option<&PathBuf>) -> anyhow::Result<MountingConfig> {
+    let Some(p) = path else {
+        return Ok(MountingConfig::default());
+    };
+    let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+    let cfg: MountingConfig = toml::from_str(&text)
+        .with_context(|| format!("{}: invalid mounting check settings", p.display()))?;
+    cfg.validate().with_context(|| format!("{}", p.display()))?;
+    Ok(cfg)
 }
 
 fn load_gait(path: Option<&PathBuf>) -> anyhow::Result<GaitConfig> {
@@ -166,6 +184,7 @@ fn run(args: Args) -> anyhow::Result<()> {
     let svc = Service::start("predict")?;
     let model = load_model(args.model.as_ref())?;
     let gait_cfg = load_gait(args.gait.as_ref())?;
+    let mounting_cfg = load_mounting(args.mounting.as_ref())?;
     let origin = args
         .model
         .as_ref()
@@ -182,7 +201,19 @@ fn run(args: Args) -> anyhow::Result<()> {
         },
     };
     let (n, s, model_id) = (model.window(), model.horizon(), model.model_id());
-    let step = FrameStep::new(model, &gait_cfg, id).context("gait settings")?;
+    let step = FrameStep::with_mounting(model, &gait_cfg, &mounting_cfg, id)
+        .context("gait and mounting check settings")?;
+    if step.mounting_checked() {
+        tracing::info!(
+            max_tilt_deg = mounting_cfg.max_tilt_deg,
+            max_heading_deg = mounting_cfg.max_heading_deg,
+            "mounting check on: assists held while an IMU does not sit as the model expects"
+        );
+    } else if mounting_cfg.enabled {
+        tracing::info!("mounting check off: the model has no IMU calibration (raw sensor axes)");
+    } else {
+        tracing::warn!("mounting check off (--mounting: enabled = false)");
+    }
 
     let bus = svc.join().context("joining the bus")?;
     let mut live = Live {

@@ -38,11 +38,16 @@
 use crate::align::Rotation;
 use exo_shared::payload::{IMU_CHANNELS, MAX_IMUS};
 
-/// Settings of the mounting check. The defaults are chosen from what a mounting error looks
-/// like (an upside-down or reversed sensor is 180° off, a quarter turn 90°; a normal strapping
-/// is within ±20° of the mean) with room for the shank's own lean, not fitted to any dataset.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// Settings of the mounting check (the fields of `exo-predict --mounting FILE`, TOML). The
+/// defaults are chosen from what a mounting error looks like (an upside-down or reversed sensor
+/// is 180° off, a quarter turn 90°; a normal strapping is within ±20° of the mean) with room for
+/// the shank's own lean, not fitted to any dataset.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct MountingConfig {
+    /// `false`: nothing is checked, every prediction is trusted (as for a model without an IMU
+    /// calibration).
+    pub enabled: bool,
     /// Time constant of the mean specific force, frames.
     pub gravity_tau_frames: f32,
     /// Frames of that mean before the first verdict.
@@ -71,6 +76,7 @@ impl Default for MountingConfig {
     fn default() -> Self {
         let align = crate::align::AlignConfig::default();
         Self {
+            enabled: true,
             gravity_tau_frames: 100.0,
             settle_frames: 100,
             max_tilt_deg: 45.0,
@@ -82,6 +88,70 @@ impl Default for MountingConfig {
             max_heading_deg: 60.0,
             reversed_frames: 30,
         }
+    }
+}
+
+/// A setting of [`MountingConfig`] out of its range.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("mounting.{field} = {value}: expected {expected}")]
+pub struct MountingConfigError {
+    pub field: &'static str,
+    pub value: f64,
+    pub expected: &'static str,
+}
+
+impl MountingConfig {
+    /// Checks every field, naming the first one out of range.
+    pub fn validate(&self) -> Result<(), MountingConfigError> {
+        let check = |field, value: f64, ok: bool, expected| {
+            if value.is_finite() && ok {
+                Ok(())
+            } else {
+                Err(MountingConfigError {
+                    field,
+                    value,
+                    expected,
+                })
+            }
+        };
+        let (tau, settle) = (self.gravity_tau_frames as f64, self.settle_frames as f64);
+        check("gravity_tau_frames", tau, tau >= 1.0, ">= 1 frame")?;
+        check("settle_frames", settle, settle >= 1.0, ">= 1 frame")?;
+        let tilt = self.max_tilt_deg as f64;
+        check(
+            "max_tilt_deg",
+            tilt,
+            tilt > 0.0 && tilt <= 180.0,
+            "in (0, 180] degrees",
+        )?;
+        let share = self.min_gravity_share as f64;
+        check(
+            "min_gravity_share",
+            share,
+            (0.0..1.0).contains(&share),
+            "in [0, 1)",
+        )?;
+        let gyr = self.motion_gyr as f64;
+        check("motion_gyr", gyr, gyr > 0.0, "> 0 rad/s")?;
+        let memory = self.swing_memory_frames as f64;
+        check("swing_memory_frames", memory, memory >= 1.0, ">= 1 frame")?;
+        let min = self.min_swing_frames as f64;
+        check("min_swing_frames", min, min >= 1.0, ">= 1 frame")?;
+        let margin = self.sign_margin as f64;
+        check(
+            "sign_margin",
+            margin,
+            margin > 0.0 && margin <= 1.0,
+            "in (0, 1]",
+        )?;
+        let heading = self.max_heading_deg as f64;
+        check(
+            "max_heading_deg",
+            heading,
+            heading > 0.0 && heading <= 180.0,
+            "in (0, 180] degrees",
+        )?;
+        Ok(())
     }
 }
 
@@ -248,7 +318,7 @@ impl MountingCheck {
     ) -> Self {
         let mut sites = [None; MAX_IMUS];
         let mut n = 0;
-        if let Some(rs) = rotations {
+        if let Some(rs) = rotations.filter(|_| cfg.enabled) {
             for (k, (s, r)) in sites.iter_mut().zip(rs).enumerate() {
                 let judge = swing_known.is_none_or(|j| j.get(k).copied().unwrap_or(false));
                 *s = Some(Site::new(*r, judge));
@@ -468,6 +538,31 @@ mod tests {
         let m = axis_angle([0.0, 1.0, 0.0], std::f64::consts::PI);
         let v = run(&mut c, &as_mounted(&walk(300), &m));
         assert!(v.iter().all(Mounting::trusted));
+    }
+
+    #[test]
+    fn the_check_can_be_turned_off_and_settings_out_of_range_are_named() {
+        let cfg = MountingConfig {
+            enabled: false,
+            ..Default::default()
+        };
+        let mut c = MountingCheck::new(Some(&[IDENTITY]), None, cfg);
+        let m = axis_angle([0.0, 1.0, 0.0], std::f64::consts::PI);
+        assert!(!c.active());
+        assert!(
+            run(&mut c, &as_mounted(&walk(300), &m))
+                .iter()
+                .all(Mounting::trusted)
+        );
+        assert_eq!(MountingConfig::default().validate(), Ok(()));
+        let bad: MountingConfig = toml::from_str("max_tilt_deg = 200.0").unwrap();
+        let e = bad.validate().unwrap_err().to_string();
+        assert_eq!(
+            e,
+            "mounting.max_tilt_deg = 200: expected in (0, 180] degrees"
+        );
+        let e = toml::from_str::<MountingConfig>("max_tilt = 30.0").unwrap_err();
+        assert!(e.to_string().contains("unknown field `max_tilt`"), "{e}");
     }
 
     #[test]

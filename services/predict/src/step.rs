@@ -21,7 +21,7 @@ use exo_shared::runner::Clock;
 use crate::gait::{GaitConfig, GaitConfigError, GaitTracker};
 use crate::lstm::{PredictError, Predictor};
 use crate::model::Model;
-use crate::mounting::{Mounting, MountingCheck, MountingConfig};
+use crate::mounting::{Mounting, MountingCheck, MountingConfig, MountingConfigError};
 
 /// One frame's prediction.
 #[derive(Debug, Clone, Copy)]
@@ -51,13 +51,35 @@ pub struct PredictionStep {
     output: Vec<f32>,
 }
 
+/// Settings a step cannot run with.
+#[derive(Debug, thiserror::Error)]
+pub enum StepConfigError {
+    #[error(transparent)]
+    Gait(#[from] GaitConfigError),
+    #[error(transparent)]
+    Mounting(#[from] MountingConfigError),
+}
+
 impl PredictionStep {
-    /// The step of `model` with the gait settings `gait`.
+    /// The step of `model` with the gait settings `gait` and the default mounting check.
     pub fn new(model: Model, gait: &GaitConfig) -> Result<Self, GaitConfigError> {
+        Self::with_mounting(model, gait, &MountingConfig::default()).map_err(|e| match e {
+            StepConfigError::Gait(e) => e,
+            StepConfigError::Mounting(e) => unreachable!("the default mounting settings: {e}"),
+        })
+    }
+
+    /// The step of `model` with the gait settings `gait` and the mounting check `mounting`.
+    pub fn with_mounting(
+        model: Model,
+        gait: &GaitConfig,
+        mounting: &MountingConfig,
+    ) -> Result<Self, StepConfigError> {
+        mounting.validate()?;
         Ok(Self {
             predictor: Predictor::new(&model),
             gait: GaitTracker::new(gait)?,
-            mounting: MountingCheck::of_model(&model, MountingConfig::default()),
+            mounting: MountingCheck::of_model(&model, *mounting),
             force_mask: model.force_mask(),
             input: vec![0.0; model.n_inputs()],
             output: vec![0.0; model.n_outputs()],
@@ -78,6 +100,12 @@ impl PredictionStep {
     /// The mounting check's verdict after the last frame.
     pub fn mounting(&self) -> Mounting {
         self.mounting.verdict()
+    }
+
+    /// Whether the mounting check is on (the model has an IMU calibration and the settings do
+    /// not turn it off).
+    pub fn mounting_checked(&self) -> bool {
+        self.mounting.active()
     }
 
     /// Forgets the window and the gait state (a hole in the frames, a new trial). The
@@ -301,13 +329,25 @@ pub struct FrameStep {
 }
 
 impl FrameStep {
-    /// The step of `model` with gait settings `gait` for the predictor `id`.
-    pub fn new(model: Model, gait: &GaitConfig, id: Identity) -> Result<Self, GaitConfigError> {
+    /// The step of `model` with gait settings `gait` and the default mounting check for the
+    /// predictor `id`.
+    pub fn new(model: Model, gait: &GaitConfig, id: Identity) -> Result<Self, StepConfigError> {
+        Self::with_mounting(model, gait, &MountingConfig::default(), id)
+    }
+
+    /// The step of `model` with gait settings `gait` and mounting check `mounting` for the
+    /// predictor `id`.
+    pub fn with_mounting(
+        model: Model,
+        gait: &GaitConfig,
+        mounting: &MountingConfig,
+        id: Identity,
+    ) -> Result<Self, StepConfigError> {
         Ok(Self {
             horizon: model.horizon() as u32,
             force_mask: model.force_mask(),
             model_id: model.model_id(),
-            step: PredictionStep::new(model, gait)?,
+            step: PredictionStep::with_mounting(model, gait, mounting)?,
             handover: Handover::new(id.initial_role),
             id,
             last_index: None,
@@ -320,6 +360,11 @@ impl FrameStep {
     /// The model.
     pub fn model(&self) -> &Model {
         self.step.model()
+    }
+
+    /// Whether the mounting check is on.
+    pub fn mounting_checked(&self) -> bool {
+        self.step.mounting_checked()
     }
 
     /// The counters so far.
