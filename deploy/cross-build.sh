@@ -21,7 +21,7 @@
 # binaries land in <target dir>/aarch64-unknown-linux-gnu/release, stripped copies and the
 # deploy files in DIR:
 #   DIR/opt/exo/bin/     exo-supervisor, the four services, exo, exo-ctl, latency-probe,
-#                        exo-record, exo-ble-scan, exo-bench, check-pi.sh
+#                        exo-record, exo-ble-scan, exo-bench, exo-calibrate, check-pi.sh
 #   DIR/opt/exo/share/   pipeline-pi.toml, tsnd151.env, systemd/, udev/, limits.d/, sysusers.d/ (copied into
 #                        /etc by hand on the first install, so an upgrade never overwrites them)
 #   DIR/opt/exo/docs/    deploy-pi.md
@@ -32,8 +32,8 @@ set -eu
 cd "$(dirname "$0")/.."
 TARGET=aarch64-unknown-linux-gnu
 # the packages of the binaries that go onto the Pi, and the binaries
-PACKAGES="exo-supervisor exo-acquire exo-resample exo-predict exo-actuate exo exo-ctl latency-probe exo-record exo-ble-scan exo-bench"
-BINS="exo-supervisor exo-acquire exo-resample exo-predict exo-actuate exo exo-ctl latency-probe exo-record exo-ble-scan exo-bench"
+PACKAGES="exo-supervisor exo-acquire exo-resample exo-predict exo-actuate exo exo-ctl latency-probe exo-record exo-ble-scan exo-bench exo-calibrate"
+BINS="exo-supervisor exo-acquire exo-resample exo-predict exo-actuate exo exo-ctl latency-probe exo-record exo-ble-scan exo-bench exo-calibrate"
 
 OUT=target/pi
 MODE=pack

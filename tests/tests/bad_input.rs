@@ -187,6 +187,16 @@ fn every_binary_answers_help() {
         "exo-actuate",
         "exo-sim",
         "exo-train",
+        "exo-calibrate",
+        "exo-eval",
+        "exo-import",
+        "exo-ctl",
+        "exo-record",
+        "exo-console",
+        "exo-chaos",
+        "exo-bench",
+        "exo-ble-scan",
+        "latency-probe",
     ] {
         let out = Command::new(bin(b)).arg("--help").output().unwrap();
         assert!(out.status.success(), "{b} --help failed");
