@@ -103,54 +103,74 @@ pub struct MountingConfigError {
 impl MountingConfig {
     /// Checks every field, naming the first one out of range.
     pub fn validate(&self) -> Result<(), MountingConfigError> {
-        let check = |field, value: f64, ok: bool, expected| {
-            if value.is_finite() && ok {
-                Ok(())
-            } else {
-                Err(MountingConfigError {
+        type Rule = (&'static str, f64, fn(f64) -> bool, &'static str);
+        let frames = |v: f64| v >= 1.0;
+        let angle = |v: f64| v > 0.0 && v <= 180.0;
+        let rules: [Rule; 9] = [
+            (
+                "gravity_tau_frames",
+                self.gravity_tau_frames as f64,
+                frames,
+                ">= 1 frame",
+            ),
+            (
+                "settle_frames",
+                self.settle_frames as f64,
+                frames,
+                ">= 1 frame",
+            ),
+            (
+                "max_tilt_deg",
+                self.max_tilt_deg as f64,
+                angle,
+                "in (0, 180] degrees",
+            ),
+            (
+                "min_gravity_share",
+                self.min_gravity_share as f64,
+                |v| (0.0..1.0).contains(&v),
+                "in [0, 1)",
+            ),
+            (
+                "motion_gyr",
+                self.motion_gyr as f64,
+                |v| v > 0.0,
+                "> 0 rad/s",
+            ),
+            (
+                "swing_memory_frames",
+                self.swing_memory_frames as f64,
+                frames,
+                ">= 1 frame",
+            ),
+            (
+                "min_swing_frames",
+                self.min_swing_frames as f64,
+                frames,
+                ">= 1 frame",
+            ),
+            (
+                "sign_margin",
+                self.sign_margin as f64,
+                |v| v > 0.0 && v <= 1.0,
+                "in (0, 1]",
+            ),
+            (
+                "max_heading_deg",
+                self.max_heading_deg as f64,
+                angle,
+                "in (0, 180] degrees",
+            ),
+        ];
+        for (field, value, ok, expected) in rules {
+            if !(value.is_finite() && ok(value)) {
+                return Err(MountingConfigError {
                     field,
                     value,
                     expected,
-                })
+                });
             }
-        };
-        let (tau, settle) = (self.gravity_tau_frames as f64, self.settle_frames as f64);
-        check("gravity_tau_frames", tau, tau >= 1.0, ">= 1 frame")?;
-        check("settle_frames", settle, settle >= 1.0, ">= 1 frame")?;
-        let tilt = self.max_tilt_deg as f64;
-        check(
-            "max_tilt_deg",
-            tilt,
-            tilt > 0.0 && tilt <= 180.0,
-            "in (0, 180] degrees",
-        )?;
-        let share = self.min_gravity_share as f64;
-        check(
-            "min_gravity_share",
-            share,
-            (0.0..1.0).contains(&share),
-            "in [0, 1)",
-        )?;
-        let gyr = self.motion_gyr as f64;
-        check("motion_gyr", gyr, gyr > 0.0, "> 0 rad/s")?;
-        let memory = self.swing_memory_frames as f64;
-        check("swing_memory_frames", memory, memory >= 1.0, ">= 1 frame")?;
-        let min = self.min_swing_frames as f64;
-        check("min_swing_frames", min, min >= 1.0, ">= 1 frame")?;
-        let margin = self.sign_margin as f64;
-        check(
-            "sign_margin",
-            margin,
-            margin > 0.0 && margin <= 1.0,
-            "in (0, 1]",
-        )?;
-        let heading = self.max_heading_deg as f64;
-        check(
-            "max_heading_deg",
-            heading,
-            heading > 0.0 && heading <= 180.0,
-            "in (0, 180] degrees",
-        )?;
+        }
         Ok(())
     }
 }

@@ -447,27 +447,38 @@ impl FrameStep {
         self.stats.predictions += 1;
         // a change of the verdict's kind (not of its angle) is logged: rare, not per frame
         if std::mem::discriminant(&mounting) != std::mem::discriminant(&self.mounting) {
-            self.log_mounting(mounting, f.index);
+            self.log_mounting(mounting, f.index, out.role);
         }
         self.mounting = mounting;
         Ok(true)
     }
 
     #[cold]
-    fn log_mounting(&self, now: Mounting, index: u64) {
+    fn log_mounting(&self, now: Mounting, index: u64, role: u32) {
+        // the active predictor and its hot standby both log: say which one this is
+        let role = match role {
+            role::ACTIVE => "active",
+            role::STANDBY => "standby",
+            _ => "shadow",
+        };
         let site = (0..MAX_IMUS)
             .find(|&k| self.step.mounting.site(k).is_some_and(|m| !m.trusted()))
             .and_then(|k| self.step.model().sites().get(k));
         match now {
             Mounting::Ok if self.step.mounting.active() => {
-                tracing::info!(index, "IMU mounting as the model expects: assists allowed")
+                tracing::info!(
+                    index,
+                    role,
+                    "IMU mounting as the model expects: assists allowed"
+                )
             }
             Mounting::Ok => {}
             Mounting::Settling => {
-                tracing::info!(index, "IMU mounting check settling: assists held")
+                tracing::info!(index, role, "IMU mounting check settling: assists held")
             }
             bad => tracing::warn!(
                 index,
+                role,
                 site = site.map(String::as_str).unwrap_or("?"),
                 "IMU {bad}: assists held until it sits as the model expects (strap it right, \
                  or calibrate the model to this wearer)"
