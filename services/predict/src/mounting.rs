@@ -70,6 +70,11 @@ pub struct MountingConfig {
     pub max_heading_deg: f32,
     /// … except for fewer than this many frames in a row.
     pub reversed_frames: u32,
+    /// The stricter rule: a site whose swing sign the model knows is trusted only once its
+    /// swing has shown it the right way round ([`Mounting::Unconfirmed`] until then). No
+    /// assist on a sensor strapped back to front, at the cost of the first strides after every
+    /// start of the predictor. Off by default.
+    pub require_swing: bool,
 }
 
 impl Default for MountingConfig {
@@ -87,6 +92,7 @@ impl Default for MountingConfig {
             sign_margin: align.sign_margin as f32,
             max_heading_deg: 60.0,
             reversed_frames: 30,
+            require_swing: false,
         }
     }
 }
@@ -186,6 +192,9 @@ pub enum Mounting {
     Tilted { deg: f32 },
     /// The forward swing is this many degrees from the segment's `+x` about the vertical.
     Reversed { deg: f32 },
+    /// [`MountingConfig::require_swing`]: the swing has not yet shown the sensor the right way
+    /// round.
+    Unconfirmed,
 }
 
 impl Mounting {
@@ -209,6 +218,10 @@ impl std::fmt::Display for Mounting {
                 "reversed: its forward swing is {deg:.0}° from the model's (strapped on the \
                  other way round?)"
             ),
+            Mounting::Unconfirmed => write!(
+                f,
+                "not yet confirmed by the swing (require_swing: walk a few steps)"
+            ),
         }
     }
 }
@@ -225,6 +238,8 @@ struct Site {
     beyond: u32,
     /// Whether the swing is judged (the model knows its sign).
     judge_swing: bool,
+    /// The swing has been decided within the heading limit at least once.
+    confirmed: bool,
 }
 
 impl Site {
@@ -232,6 +247,7 @@ impl Site {
         Self {
             rotation,
             judge_swing,
+            confirmed: false,
             up: [0.0; 3],
             frames: 0,
             skew: [0.0; 2],
@@ -267,7 +283,11 @@ impl Site {
         }
         self.beyond = match self.heading(cfg) {
             Some(deg) if !at_most(deg, cfg.max_heading_deg) => self.beyond.saturating_add(1),
-            _ => 0,
+            Some(_) => {
+                self.confirmed = true;
+                0
+            }
+            None => 0,
         };
     }
 
@@ -298,6 +318,7 @@ impl Site {
         }
         match self.heading(cfg) {
             Some(deg) if self.beyond >= cfg.reversed_frames => Mounting::Reversed { deg },
+            _ if cfg.require_swing && self.judge_swing && !self.confirmed => Mounting::Unconfirmed,
             _ => Mounting::Ok,
         }
     }
@@ -498,6 +519,35 @@ mod tests {
         let mut c = MountingCheck::new(Some(&[IDENTITY]), Some(&[false]), cfg);
         let v = run(&mut c, &as_mounted(&walk(1500), &upside));
         assert!(matches!(v.last(), Some(Mounting::Tilted { .. })));
+    }
+
+    #[test]
+    fn with_require_swing_a_sensor_is_trusted_only_once_its_swing_showed_it_the_right_way_round() {
+        let cfg = MountingConfig {
+            require_swing: true,
+            ..Default::default()
+        };
+        // right way round: held while standing (the first 2 s of `walk`), trusted within the
+        // first stride, and it stays trusted through a pause (confirmation is not forgotten)
+        let mut c = MountingCheck::new(Some(&[IDENTITY]), None, cfg);
+        let v = run(&mut c, &walk(1500));
+        assert!(v[100..200].iter().all(|m| *m == Mounting::Unconfirmed));
+        let first = v
+            .iter()
+            .position(Mounting::trusted)
+            .expect("never confirmed");
+        assert!((200..350).contains(&first), "confirmed at frame {first}");
+        assert!(v[first..].iter().all(Mounting::trusted));
+        let standing = vec![walk(10)[0]; 300];
+        assert!(run(&mut c, &standing).iter().all(Mounting::trusted));
+        // back to front: never trusted, not even in the first stride
+        let back = axis_angle([0.0, 0.0, 1.0], std::f64::consts::PI);
+        let mut c = MountingCheck::new(Some(&[IDENTITY]), None, cfg);
+        let v = run(&mut c, &as_mounted(&walk(1500), &back));
+        assert!(v.iter().all(|m| !m.trusted()));
+        // a site whose swing sign the model does not know is not waited for
+        let mut c = MountingCheck::new(Some(&[IDENTITY]), Some(&[false]), cfg);
+        assert!(run(&mut c, &walk(300))[100..].iter().all(Mounting::trusted));
     }
 
     #[test]

@@ -476,6 +476,13 @@ impl FrameStep {
             Mounting::Settling => {
                 tracing::info!(index, role, "IMU mounting check settling: assists held")
             }
+            Mounting::Unconfirmed => tracing::info!(
+                index,
+                role,
+                site = site.map(String::as_str).unwrap_or("?"),
+                "IMU mounting not yet confirmed by the swing (require_swing): assists held \
+                 until the first steps show it"
+            ),
             bad => tracing::warn!(
                 index,
                 role,

@@ -20,7 +20,7 @@
 //! tracker settings on the measured force (`measured_phase_<foot>`, `measured_swing_onset_<foot>`,
 //! `measured_heel_strike_<foot>`) so timing can be scored without re-implementing the tracker,
 //! and last `mounting`: the live predictor's mounting check when the prediction was made
-//! (`ok`, `settling`, `tilted`, `reversed`; anything but `ok` and the actuator would not have
+//! (`ok`, `settling`, `tilted`, `reversed`, `unconfirmed`; anything but `ok` and the actuator would not have
 //! assisted on that prediction, see `exo_predict::mounting`).
 //!
 //! One file for all trials (the `subject` and `trial` columns tell them apart: one
@@ -117,6 +117,7 @@ fn mounting_name(m: &Mounting) -> &'static str {
         Mounting::Settling => "settling",
         Mounting::Tilted { .. } => "tilted",
         Mounting::Reversed { .. } => "reversed",
+        Mounting::Unconfirmed => "unconfirmed",
     }
 }
 
