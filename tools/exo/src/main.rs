@@ -574,6 +574,14 @@ fn summary(
         "mounting check  {} of {} acted-on predictions held (an IMU not as the model expects, or settling after a start: no assist on them)",
         live.untrusted, live.active
     );
+    if live.untrusted > 200 && 2 * live.untrusted > live.active {
+        let _ = writeln!(
+            w,
+            "  most were held: the predictor's log names the IMU that does not sit as the model \
+             expects (upside down, back to front?); strap it right, or calibrate the model to \
+             this wearer (the live calibration, exo-calibrate)"
+        );
+    }
     let _ = writeln!(
         w,
         "force error     MAE {} over {} cell values   (paper: 33.9 N without, 40.3 N with the exoskeleton)",
