@@ -191,6 +191,8 @@ pub(crate) struct Loaded<'a> {
     pub(crate) trials: Vec<&'a Trial>,
     pub(crate) mass: BTreeMap<String, Option<f64>>,
     unit: f32,
+    /// The live predictor's mounting check settings (default: exo-predict's).
+    pub(crate) mounting: exo_predict::mounting::MountingConfig,
 }
 
 impl<'a> Loaded<'a> {
@@ -225,6 +227,7 @@ impl<'a> Loaded<'a> {
             trials,
             mass,
             unit,
+            mounting: Default::default(),
         })
     }
 
@@ -257,6 +260,7 @@ impl<'a> Loaded<'a> {
             body_mass_kg: mass,
             unit_to_n: self.unit,
             n_inputs: self.data.n_inputs(),
+            mounting: &self.mounting,
         };
         trace::run_trial(model, &input, &gait_for(gait, mass))
     }

@@ -58,6 +58,8 @@ pub enum EvalError {
     Figure(#[from] exo_svg::FigureError),
     #[error("gait settings: {0}")]
     Gait(exo_predict::gait::GaitConfigError),
+    #[error("mounting check settings: {0}")]
+    Mounting(exo_predict::mounting::MountingConfigError),
     #[error("{trial}: prediction failed at frame {frame}: {error}")]
     Predict {
         trial: String,
@@ -82,6 +84,15 @@ pub enum EvalError {
 impl From<exo_predict::gait::GaitConfigError> for EvalError {
     fn from(e: exo_predict::gait::GaitConfigError) -> EvalError {
         EvalError::Gait(e)
+    }
+}
+
+impl From<exo_predict::step::StepConfigError> for EvalError {
+    fn from(e: exo_predict::step::StepConfigError) -> EvalError {
+        match e {
+            exo_predict::step::StepConfigError::Gait(e) => EvalError::Gait(e),
+            exo_predict::step::StepConfigError::Mounting(e) => EvalError::Mounting(e),
+        }
     }
 }
 

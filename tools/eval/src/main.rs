@@ -117,6 +117,10 @@ struct PredictArgs {
     /// Gait settings (TOML, the fields of exo-predict's [gait] table).
     #[arg(long)]
     gait: Option<PathBuf>,
+    /// Mounting check settings (TOML, the fields of `exo-predict --mounting`) for the
+    /// `mounting` column. Default: exo-predict's.
+    #[arg(long, value_name = "FILE")]
+    mounting: Option<PathBuf>,
     /// Trials run at once. Default: the number of CPUs, at most 4.
     #[arg(long)]
     jobs: Option<usize>,
@@ -194,6 +198,17 @@ fn read_gait(path: &PathBuf) -> anyhow::Result<GaitConfig> {
     table
         .try_into()
         .with_context(|| format!("{}: invalid gait settings", path.display()))
+}
+
+/// Mounting check settings from TOML (the fields of `exo-predict --mounting`), checked.
+fn read_mounting(path: &PathBuf) -> anyhow::Result<exo_predict::mounting::MountingConfig> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let cfg: exo_predict::mounting::MountingConfig = toml::from_str(&text)
+        .with_context(|| format!("{}: invalid mounting check settings", path.display()))?;
+    cfg.validate()
+        .with_context(|| format!("{}", path.display()))?;
+    Ok(cfg)
 }
 
 fn default_jobs() -> usize {
@@ -294,6 +309,10 @@ fn predict_main(a: PredictArgs) -> anyhow::Result<()> {
         model: a.model.clone(),
         out: a.out.clone(),
         gait,
+        mounting: match &a.mounting {
+            None => Default::default(),
+            Some(p) => read_mounting(p)?,
+        },
         jobs: a.jobs.unwrap_or_else(default_jobs),
     };
     let r = predictions::run(&opts).with_context(|| {

@@ -52,6 +52,8 @@ pub struct PredictOptions {
     pub model: PathBuf,
     pub out: PathBuf,
     pub gait: GaitConfig,
+    /// The live predictor's mounting check settings (the `mounting` column).
+    pub mounting: exo_predict::mounting::MountingConfig,
     /// Trials run at once.
     pub jobs: usize,
 }
@@ -194,7 +196,9 @@ pub fn run(opts: &PredictOptions) -> Result<PredictSummary, EvalError> {
         path: opts.data.clone(),
         error: Box::new(source),
     })?;
-    let ld = Loaded::new(&ds)?;
+    opts.mounting.validate().map_err(EvalError::Mounting)?;
+    let mut ld = Loaded::new(&ds)?;
+    ld.mounting = opts.mounting;
     let file = opts.model.display().to_string();
     let model = Model::load(&opts.model)?;
     trace::check_model(&model, &ld.data, &file)?;

@@ -6,7 +6,7 @@
 
 use exo_predict::gait::{GaitConfig, GaitTracker};
 use exo_predict::model::Model;
-use exo_predict::mounting::Mounting;
+use exo_predict::mounting::{Mounting, MountingConfig};
 use exo_predict::step::PredictionStep;
 use exo_shared::payload::{FEET, MAX_CELLS};
 use exo_train::trials::{Data, TrialData};
@@ -111,6 +111,8 @@ pub struct TrialInput<'a> {
     /// Dataset force unit → N.
     pub unit_to_n: f32,
     pub n_inputs: usize,
+    /// The live predictor's mounting check settings.
+    pub mounting: &'a MountingConfig,
 }
 
 /// Runs `model` over one trial. A trial shorter than `n + s` frames gives a run with no frame.
@@ -146,7 +148,7 @@ pub fn run_trial(
         switch: input.switch.map(|_| Vec::with_capacity(frames)),
         mounting: Vec::with_capacity(frames),
     };
-    let mut step = PredictionStep::new(model.clone(), gait)?;
+    let mut step = PredictionStep::with_mounting(model.clone(), gait, input.mounting)?;
     let mut gait_m = GaitTracker::new(gait)?;
     let mut ym = vec![0f32; no];
     let mut force = [[0f32; MAX_CELLS]; FEET];
@@ -216,6 +218,7 @@ mod tests {
             body_mass_kg: Some(70.0),
             unit_to_n: 2.0,
             n_inputs: 12,
+            mounting: &MountingConfig::default(),
         };
         let run = run_trial(&model, &input, &GaitConfig::default()).unwrap();
         // first prediction after n = 3 frames (ends at frame 2) is for frame 2 + s = 4

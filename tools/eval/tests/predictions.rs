@@ -12,6 +12,7 @@ use std::path::{Path, PathBuf};
 
 use exo_predict::gait::{GaitConfig, heel_strike_event};
 use exo_predict::model::Model;
+use exo_predict::mounting::{Mounting, MountingConfig};
 use exo_predict::step::PredictionStep;
 use exo_shared::dataset::read_dataset;
 use exo_shared::payload::{FEET, event, phase};
@@ -70,7 +71,12 @@ fn f32_of(row: &BTreeMap<String, String>, k: &str) -> f32 {
 }
 
 /// Every row against a direct run of `PredictionStep` on the calibrated model of its trial.
-fn check_against_direct_step(data_dir: &Path, model: &Model, csv: &Path) -> usize {
+fn check_against_direct_step(
+    data_dir: &Path,
+    model: &Model,
+    csv: &Path,
+    mounting: &MountingConfig,
+) -> usize {
     let ds = read_dataset(data_dir).unwrap();
     let data = Data::from_dataset(&ds).unwrap();
     let raw: Vec<_> = ds.subjects.iter().flat_map(|s| &s.trials).collect();
@@ -81,7 +87,7 @@ fn check_against_direct_step(data_dir: &Path, model: &Model, csv: &Path) -> usiz
     let mut k = 0;
     for (ti, t) in data.trials.iter().enumerate() {
         let m = exo_train::eval::for_trial(model, &data, t).unwrap();
-        let mut step = PredictionStep::new(m, &GaitConfig::default()).unwrap();
+        let mut step = PredictionStep::with_mounting(m, &GaitConfig::default(), mounting).unwrap();
         let mut produced = 0;
         for e in 0..t.len {
             let Some(p) = step.step(&t.x[e * ni..(e + 1) * ni]).unwrap() else {
@@ -114,6 +120,14 @@ fn check_against_direct_step(data_dir: &Path, model: &Model, csv: &Path) -> usiz
                     t.label()
                 );
             }
+            let verdict = match p.mounting {
+                Mounting::Ok => "ok",
+                Mounting::Settling => "settling",
+                Mounting::Tilted { .. } => "tilted",
+                Mounting::Reversed { .. } => "reversed",
+                Mounting::Unconfirmed => "unconfirmed",
+            };
+            assert_eq!(row["mounting"], verdict, "{} frame {target}", t.label());
             for (foot, side) in ["left", "right"].iter().enumerate().take(FEET) {
                 assert_eq!(
                     row[&format!("phase_{side}")],
@@ -172,8 +186,55 @@ fn predictions_csv_rows_equal_a_direct_prediction_step_run() {
     ]);
     ok(&o);
     let csv = out.join("predictions.csv");
-    let rows = check_against_direct_step(&data, &model, &csv);
+    let rows = check_against_direct_step(&data, &model, &csv, &MountingConfig::default());
     assert_eq!(rows, 4 * (1000 - (10 - 1 + 5)));
+    // --mounting: the same check settings as exo-predict's (here a longer settling and the
+    // stricter rule)
+    let strict_file = dir.join("strict.toml");
+    std::fs::write(&strict_file, "settle_frames = 500\nrequire_swing = true\n").unwrap();
+    let strict_out = dir.join("strict");
+    ok(&exo_eval(&[
+        "predict",
+        "--data",
+        data.to_str().unwrap(),
+        "--model",
+        model_file.to_str().unwrap(),
+        "--out",
+        strict_out.to_str().unwrap(),
+        "--mounting",
+        strict_file.to_str().unwrap(),
+    ]));
+    let strict = MountingConfig {
+        settle_frames: 500,
+        require_swing: true,
+        ..Default::default()
+    };
+    let strict_csv = strict_out.join("predictions.csv");
+    check_against_direct_step(&data, &model, &strict_csv, &strict);
+    let (_, strict_rows) = read_csv(&strict_csv);
+    let held = |rows: &Rows, v: &str| rows.iter().filter(|r| r["mounting"] == v).count();
+    let default_rows = read_csv(&csv).1;
+    assert!(held(&strict_rows, "settling") > held(&default_rows, "settling"));
+    assert_eq!(held(&default_rows, "unconfirmed"), 0);
+    // a setting out of range is refused naming the file and the field
+    std::fs::write(&strict_file, "max_heading_deg = 0\n").unwrap();
+    let o = exo_eval(&[
+        "predict",
+        "--data",
+        data.to_str().unwrap(),
+        "--model",
+        model_file.to_str().unwrap(),
+        "--out",
+        strict_out.to_str().unwrap(),
+        "--mounting",
+        strict_file.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("strict.toml") && err.contains("mounting.max_heading_deg = 0"),
+        "{err}"
+    );
     let (header, rows) = read_csv(&csv);
     assert_eq!(
         &header[..5],
@@ -231,7 +292,7 @@ fn heel_and_toe_cells_without_body_mass_and_long_standing_work_as_they_are() {
     ok(&o);
     let csv = out.join("predictions.csv");
     assert_eq!(
-        check_against_direct_step(&data, &model, &csv),
+        check_against_direct_step(&data, &model, &csv, &MountingConfig::default()),
         2 * (4000 - 14)
     );
     let (header, rows) = read_csv(&csv);
