@@ -180,6 +180,11 @@ pub struct PredictorSeen {
     pub horizon: u32,
     pub predictions: u64,
     pub last_frame: u64,
+    /// Whether its latest prediction was trusted (its mounting check: an IMU not as the model
+    /// expects marks it untrusted, and the actuator holds the assists).
+    pub trusted: bool,
+    /// Its predictions marked untrusted so far.
+    pub untrusted: u64,
     #[serde(skip)]
     last_seen_ns: u64,
 }
@@ -413,6 +418,7 @@ impl Display {
         self.predictors
             .retain(|s| now_ns.saturating_sub(s.last_seen_ns) < PREDICTOR_GONE_NS);
         let model_id = format!("{:016x}", p.model_id);
+        let trusted = p.flags & flags::UNTRUSTED == 0;
         if let Some(s) = self
             .predictors
             .iter_mut()
@@ -424,6 +430,8 @@ impl Display {
             s.last_frame = p.frame_index;
             s.last_seen_ns = now_ns;
             s.model_id = model_id;
+            s.trusted = trusted;
+            s.untrusted += u64::from(!trusted);
         } else if self.predictors.len() < 8 {
             self.predictors.push(PredictorSeen {
                 predictor_id: p.predictor_id,
@@ -432,6 +440,8 @@ impl Display {
                 horizon: p.horizon,
                 predictions: 1,
                 last_frame: p.frame_index,
+                trusted,
+                untrusted: u64::from(!trusted),
                 last_seen_ns: now_ns,
             });
         }
@@ -786,6 +796,31 @@ mod tests {
             !serde_json::to_string(&d.snapshot(&mut cur, T0))
                 .unwrap()
                 .contains('\n')
+        );
+    }
+
+    #[test]
+    fn a_predictor_whose_mounting_check_holds_its_predictions_is_shown() {
+        let mut d = Display::new(T0, 5.0);
+        for k in 1..=3 {
+            let mut p = prediction(k, role::ACTIVE);
+            p.flags |= flags::UNTRUSTED;
+            d.on_prediction(&p, T0);
+        }
+        let view = |d: &mut Display| {
+            let s = d.snapshot(&mut Cursor::default(), T0 + 100 * MS);
+            serde_json::to_value(&s).unwrap()["predictors"][0].clone()
+        };
+        let v = view(&mut d);
+        assert_eq!(
+            (v["trusted"].as_bool(), v["untrusted"].as_u64()),
+            (Some(false), Some(3))
+        );
+        d.on_prediction(&prediction(4, role::ACTIVE), T0);
+        let v = view(&mut d);
+        assert_eq!(
+            (v["trusted"].as_bool(), v["untrusted"].as_u64()),
+            (Some(true), Some(3))
         );
     }
 
