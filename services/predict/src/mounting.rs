@@ -24,7 +24,11 @@
 //!   swing backwards: 180°; turned a quarter round the leg: 90°; a pivot turn can swing it past
 //!   the limit for a few tenths of a second, hence the run). An undecided asymmetry (standing;
 //!   a foot IMU, whose swing is nearly symmetric) says nothing and blocks nothing: a sensor
-//!   strapped on back to front is only found once the wearer has walked a few steps.
+//!   strapped on back to front is only found once the wearer has walked a few steps
+//!   ([`MountingConfig::require_swing`] is the stricter rule: trusted only once the swing has
+//!   shown the sensor the right way round). A site whose swing sign the model does not know
+//!   (`align.swing_known` of the model file: the calibration's swing could not decide it) is
+//!   checked for up only.
 //!
 //! The verdict is [`Mounting::Settling`] until the mean of up has seen
 //! [`MountingConfig::settle_frames`] frames since the start.

@@ -639,15 +639,22 @@ impl Report {
         );
         let _ = writeln!(
             o,
-            "{:>4} {:>14} {:>12} {:>18} {:>18} {:>16}",
-            "n", "per frame µs", "predict µs", "whole window µs", "paper Pi 3B ms", "paper / whole"
+            "{:>4} {:>14} {:>14} {:>12} {:>18} {:>18} {:>16}",
+            "n",
+            "per frame µs",
+            "w/o check µs",
+            "predict µs",
+            "whole window µs",
+            "paper Pi 3B ms",
+            "paper / whole"
         );
         for r in &self.table1 {
             let _ = writeln!(
                 o,
-                "{:>4} {:>14} {:>12} {:>18} {:>18.0} {:>16}",
+                "{:>4} {:>14} {:>14} {:>12} {:>18} {:>18.0} {:>16}",
                 r.n,
                 fmt_us(r.per_frame_us),
+                fmt_us(r.per_frame_unchecked_us),
                 fmt_us(r.predict_us),
                 fmt_us(r.whole_window_us),
                 r.paper_pi3b_ms,
@@ -656,7 +663,7 @@ impl Report {
         }
         let _ = writeln!(
             o,
-            "  per frame = push_frame + predict (what exo-predict runs per frame); whole window = reset + n push_frame + predict (a full forward pass, as in the paper)"
+            "  per frame = push_frame + predict (what exo-predict runs per frame, with the mounting check: the model has an IMU calibration); w/o check = the same step on the same network without one, batches interleaved; whole window = reset + n push_frame + predict (a full forward pass, as in the paper)"
         );
         if let Some(k) = &self.table1_kernels {
             o.push_str(&k.render());
@@ -758,6 +765,7 @@ mod tests {
         r.table1.push(Row {
             n: 20,
             per_frame_us: 5.0,
+            per_frame_unchecked_us: 4.9,
             predict_us: 4.0,
             whole_window_us: 9.0,
             paper_pi3b_ms: 24.0,

@@ -46,6 +46,9 @@ pub struct Row {
     pub n: usize,
     /// Median per call, µs.
     pub per_frame_us: f64,
+    /// The same step on the same network without an IMU calibration, so without the mounting
+    /// check (batches interleaved with `per_frame_us`'s), µs.
+    pub per_frame_unchecked_us: f64,
     pub predict_us: f64,
     pub whole_window_us: f64,
     /// The paper's value, ms.
@@ -78,10 +81,34 @@ fn time_batches(plan: &Plan, mut f: impl FnMut()) -> f64 {
     median(&per_call)
 }
 
+/// Times two costs in alternating batches (a change of machine load hits both alike): the
+/// medians per call, µs.
+fn time_pair(plan: &Plan, mut f: impl FnMut(), mut g: impl FnMut()) -> (f64, f64) {
+    for _ in 0..plan.calls {
+        f();
+        g();
+    }
+    let batch = |h: &mut dyn FnMut()| {
+        let t0 = clock::now_ns();
+        for _ in 0..plan.calls {
+            h();
+        }
+        (clock::now_ns() - t0) as f64 / plan.calls as f64 / 1e3
+    };
+    let (mut a, mut b) = (Vec::new(), Vec::new());
+    for _ in 0..plan.batches {
+        a.push(batch(&mut f));
+        b.push(batch(&mut g));
+    }
+    (median(&a), median(&b))
+}
+
 /// Times one n.
 pub fn measure(n: usize, plan: &Plan) -> Result<Row, BenchError> {
-    // calibrated like the bundled model, so the per-frame step includes the mounting check
-    let model = random_model(n, 20, 2, 32, &[16], 11 + n as u64)
+    // calibrated like the bundled model, so the per-frame step includes the mounting check;
+    // `raw`, the same network without it, is the same run's baseline of that check
+    let raw = random_model(n, 20, 2, 32, &[16], 11 + n as u64);
+    let model = raw
         .with_calibration(vec![exo_predict::align::IDENTITY; 2], None, "bench")
         .map_err(|e| BenchError::Failed {
             what: format!("Table 1, n = {n}"),
@@ -111,14 +138,27 @@ pub fn measure(n: usize, plan: &Plan) -> Result<Row, BenchError> {
             detail: e.to_string(),
         }
     })?;
+    let mut unchecked =
+        PredictionStep::new(raw, &GaitConfig::default()).map_err(|e| BenchError::Failed {
+            what: format!("Table 1, n = {n}"),
+            detail: e.to_string(),
+        })?;
     for f in frames.iter().take(n) {
         step.step(f).map_err(err)?;
+        unchecked.step(f).map_err(err)?;
     }
-    let mut k = 0usize;
-    let per_frame_us = time_batches(plan, || {
-        k = (k + 1) % frames.len();
-        let _ = black_box(step.step(black_box(&frames[k])));
-    });
+    let (mut k, mut j) = (0usize, 0usize);
+    let (per_frame_us, per_frame_unchecked_us) = time_pair(
+        plan,
+        || {
+            k = (k + 1) % frames.len();
+            let _ = black_box(step.step(black_box(&frames[k])));
+        },
+        || {
+            j = (j + 1) % frames.len();
+            let _ = black_box(unchecked.step(black_box(&frames[j])));
+        },
+    );
     let predict_us = time_batches(plan, || {
         let _ = p.predict(black_box(&mut out));
         black_box(&out);
@@ -135,6 +175,7 @@ pub fn measure(n: usize, plan: &Plan) -> Result<Row, BenchError> {
     Ok(Row {
         n,
         per_frame_us,
+        per_frame_unchecked_us,
         predict_us,
         whole_window_us,
         paper_pi3b_ms: i.map_or(f64::NAN, |i| PAPER_PI3B_MS[i]),
