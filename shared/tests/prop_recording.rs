@@ -150,8 +150,13 @@ proptest! {
         let p = temp_file();
         let mut bytes = Vec::new();
         if prefix_header {
-            // a valid header followed by garbage: the garbage is records or trailing bytes
-            bytes = write(&[]).1;
+            // a valid header followed by garbage: the garbage is records or trailing bytes.
+            // Regression: the header's own scratch file was never removed (about 130
+            // directories left in the temporary directory per run of this file)
+            let (header, b) = write(&[]);
+            cleanup(&header);
+            prop_assert!(!header.parent().unwrap().exists());
+            bytes = b;
         }
         bytes.extend(&data);
         std::fs::write(&p, &bytes).unwrap();
