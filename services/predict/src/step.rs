@@ -63,10 +63,7 @@ pub enum StepConfigError {
 impl PredictionStep {
     /// The step of `model` with the gait settings `gait` and the default mounting check.
     pub fn new(model: Model, gait: &GaitConfig) -> Result<Self, GaitConfigError> {
-        Self::with_mounting(model, gait, &MountingConfig::default()).map_err(|e| match e {
-            StepConfigError::Gait(e) => e,
-            StepConfigError::Mounting(e) => unreachable!("the default mounting settings: {e}"),
-        })
+        Self::build(model, gait, MountingConfig::default())
     }
 
     /// The step of `model` with the gait settings `gait` and the mounting check `mounting`.
@@ -76,10 +73,18 @@ impl PredictionStep {
         mounting: &MountingConfig,
     ) -> Result<Self, StepConfigError> {
         mounting.validate()?;
+        Ok(Self::build(model, gait, *mounting)?)
+    }
+
+    fn build(
+        model: Model,
+        gait: &GaitConfig,
+        mounting: MountingConfig,
+    ) -> Result<Self, GaitConfigError> {
         Ok(Self {
             predictor: Predictor::new(&model),
             gait: GaitTracker::new(gait)?,
-            mounting: MountingCheck::of_model(&model, *mounting),
+            mounting: MountingCheck::of_model(&model, mounting),
             force_mask: model.force_mask(),
             input: vec![0.0; model.n_inputs()],
             output: vec![0.0; model.n_outputs()],
@@ -622,22 +627,27 @@ mod tests {
         for (upside_down, want_held_after) in [(false, false), (true, true)] {
             let clock = ManualClock::new(0);
             let mut s = FrameStep::new(cal.clone(), &GaitConfig::default(), id()).unwrap();
-            let mut flagged = Vec::new();
-            for (k, w) in walk.iter().enumerate() {
-                let mut f = Frame::zeroed();
-                f.index = k as u64;
-                f.t_frame_ns = k as u64 * FRAME_PERIOD_NS;
-                f.imu[0] = *w;
-                f.imu[1] = *w;
-                if upside_down {
-                    crate::align::rotate_site(&turn, &mut f.imu[1]);
+            // frames `range`, frame k carrying walk[k - shift]: (k, untrusted) per prediction
+            let feed_walk = |s: &mut FrameStep, range: std::ops::Range<usize>, shift| {
+                let mut got = Vec::new();
+                for k in range {
+                    let mut f = Frame::zeroed();
+                    f.index = k as u64;
+                    f.t_frame_ns = k as u64 * FRAME_PERIOD_NS;
+                    f.imu[0] = walk[k - shift];
+                    f.imu[1] = walk[k - shift];
+                    if upside_down {
+                        crate::align::rotate_site(&turn, &mut f.imu[1]);
+                    }
+                    clock.set(f.t_frame_ns + 1_000_000);
+                    let mut p = Prediction::zeroed();
+                    if s.on_frame(&clock, &f, &mut p).unwrap() {
+                        got.push((k, p.flags & flags::UNTRUSTED != 0));
+                    }
                 }
-                clock.set(f.t_frame_ns + 1_000_000);
-                let mut p = Prediction::zeroed();
-                if s.on_frame(&clock, &f, &mut p).unwrap() {
-                    flagged.push((k, p.flags & flags::UNTRUSTED != 0));
-                }
-            }
+                got
+            };
+            let flagged = feed_walk(&mut s, 0..walk.len(), 0);
             // settling: the first second is held either way
             assert!(flagged.iter().filter(|(k, _)| *k < 99).all(|(_, u)| *u));
             assert!(
@@ -650,24 +660,9 @@ mod tests {
             let held = flagged.iter().filter(|(_, u)| *u).count() as u64;
             assert_eq!(s.stats().untrusted, held);
             // a hole in the frames restarts the window, not the check: no second settling
-            let mut after = Vec::new();
-            for k in 700..720u64 {
-                let mut f = Frame::zeroed();
-                f.index = k;
-                f.t_frame_ns = k * FRAME_PERIOD_NS;
-                f.imu[0] = walk[k as usize - 200];
-                f.imu[1] = walk[k as usize - 200];
-                if upside_down {
-                    crate::align::rotate_site(&turn, &mut f.imu[1]);
-                }
-                clock.set(f.t_frame_ns + 1_000_000);
-                let mut p = Prediction::zeroed();
-                if s.on_frame(&clock, &f, &mut p).unwrap() {
-                    after.push(p.flags & flags::UNTRUSTED != 0);
-                }
-            }
+            let after = feed_walk(&mut s, 700..720, 200);
             assert_eq!(s.stats().resets, 1);
-            assert!(!after.is_empty() && after.iter().all(|u| *u == want_held_after));
+            assert!(!after.is_empty() && after.iter().all(|(_, u)| *u == want_held_after));
         }
     }
 

@@ -172,19 +172,22 @@ fn predictions_csv_rows_equal_a_direct_prediction_step_run() {
         model.file_meta().align.is_some(),
         "the test needs an aligned model (calibrated per trial)"
     );
+    // exo-eval predict into `out`, with extra arguments
+    let predict = |out: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "predict",
+            "--data",
+            data.to_str().unwrap(),
+            "--model",
+            model_file.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        exo_eval(&args)
+    };
     let out = dir.join("out");
-    let o = exo_eval(&[
-        "predict",
-        "--data",
-        data.to_str().unwrap(),
-        "--model",
-        model_file.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--jobs",
-        "2",
-    ]);
-    ok(&o);
+    ok(&predict(&out, &["--jobs", "2"]));
     let csv = out.join("predictions.csv");
     let rows = check_against_direct_step(&data, &model, &csv, &MountingConfig::default());
     assert_eq!(rows, 4 * (1000 - (10 - 1 + 5)));
@@ -193,17 +196,8 @@ fn predictions_csv_rows_equal_a_direct_prediction_step_run() {
     let strict_file = dir.join("strict.toml");
     std::fs::write(&strict_file, "settle_frames = 500\nrequire_swing = true\n").unwrap();
     let strict_out = dir.join("strict");
-    ok(&exo_eval(&[
-        "predict",
-        "--data",
-        data.to_str().unwrap(),
-        "--model",
-        model_file.to_str().unwrap(),
-        "--out",
-        strict_out.to_str().unwrap(),
-        "--mounting",
-        strict_file.to_str().unwrap(),
-    ]));
+    let strict_arg = ["--mounting", strict_file.to_str().unwrap()];
+    ok(&predict(&strict_out, &strict_arg));
     let strict = MountingConfig {
         settle_frames: 500,
         require_swing: true,
@@ -218,17 +212,7 @@ fn predictions_csv_rows_equal_a_direct_prediction_step_run() {
     assert_eq!(held(&default_rows, "unconfirmed"), 0);
     // a setting out of range is refused naming the file and the field
     std::fs::write(&strict_file, "max_heading_deg = 0\n").unwrap();
-    let o = exo_eval(&[
-        "predict",
-        "--data",
-        data.to_str().unwrap(),
-        "--model",
-        model_file.to_str().unwrap(),
-        "--out",
-        strict_out.to_str().unwrap(),
-        "--mounting",
-        strict_file.to_str().unwrap(),
-    ]);
+    let o = predict(&strict_out, &strict_arg);
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
