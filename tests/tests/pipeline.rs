@@ -494,6 +494,92 @@ fn a_sensor_strapped_upside_down_is_calibrated_away_live() {
     assert_bus_clean(&prefix, Duration::from_secs(5));
 }
 
+/// The mounting check's hold is a rule of the control stages themselves: with a sensor upside
+/// down and no live calibration, killing the active predictor (its hot standby takes over, a
+/// new one warms up on the kept frames) and then the actuator (it restarts in its safe state)
+/// lets no assist through.
+#[test]
+fn an_upside_down_sensor_gets_no_assist_through_kill_9_of_predictor_and_actuator() {
+    let dir = temp_dir("upsidedown-kill9");
+    let prefix = unique_prefix();
+    let acquire = [
+        "--source",
+        "sim",
+        "--subject-index",
+        "9",
+        "--seed",
+        "1",
+        "--sim-strap-left",
+        "upside-down",
+    ];
+    let services = pipelines::standard(&["--min-horizon", "12"], &acquire);
+    let pipeline = pipelines::write(&dir, &prefix, &services, "[swap]\nstandby = true\n");
+    let out = dir.join("out");
+    let mut exo = Proc::spawn(
+        "exo",
+        &[
+            "--pipeline",
+            &pipeline.display().to_string(),
+            "--duration",
+            "20",
+            "--no-calibrate",
+            "--out",
+            &out.display().to_string(),
+            "--quiet",
+        ],
+        &prefix,
+        &dir.join("exo.log"),
+    );
+    // the active predictor: the exo-predict on the bus started without --role
+    let active = || {
+        processes_on_bus(&prefix).into_iter().find(|pid| {
+            std::fs::read(format!("/proc/{pid}/cmdline")).is_ok_and(|c| {
+                let args: Vec<&[u8]> = c.split(|b| *b == 0).collect();
+                args.first().is_some_and(|a| a.ends_with(b"exo-predict"))
+                    && !args.contains(&&b"--role"[..])
+            })
+        })
+    };
+    let first = eventually(Duration::from_secs(30), active).expect("no active predictor");
+    std::thread::sleep(Duration::from_secs(4));
+    for (what, pid) in [
+        ("the active predictor", Some(first)),
+        ("the actuator", pid_of(&prefix, "exo-actuate")),
+    ] {
+        let pid = pid.unwrap_or_else(|| panic!("{what} not running"));
+        // SAFETY: kill(2) of a process this test's main job started.
+        unsafe { libc::kill(pid, libc::SIGKILL) };
+        std::thread::sleep(Duration::from_secs(4));
+    }
+    let status = exo.wait_timeout(Duration::from_secs(90));
+    let log = read(&dir.join("exo.log"));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "exo failed: {status:?}\n{log}"
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(&read(&out.join("summary.json"))).expect("summary.json");
+    let restarts = &summary["restarts"];
+    assert!(
+        restarts["predict"].as_u64() >= Some(1) && restarts["actuate"].as_u64() >= Some(1),
+        "{restarts}"
+    );
+    let m = &summary["mounting"];
+    let predictions = m["predictions"].as_u64().unwrap();
+    assert!(predictions > 1000, "{m}");
+    assert_eq!(
+        m["untrusted_predictions"].as_u64(),
+        Some(predictions),
+        "{m}"
+    );
+    assert_eq!(
+        summary["counts"]["commands"].as_u64(),
+        Some(0),
+        "an assist was sent on the upside-down sensor's predictions\n{log}"
+    );
+    assert_bus_clean(&prefix, Duration::from_secs(5));
+}
+
 #[test]
 fn ctrl_c_to_the_main_job_stops_everything() {
     let dir = temp_dir("ctrlc");
