@@ -50,8 +50,13 @@ impl<T> Topic<T> {
         }
     }
 
+    /// Keeps the last `history` samples; a subscriber that asks for them all needs a buffer
+    /// that holds them, so the largest allowed buffer grows to fit.
     const fn with_history(mut self, history: usize) -> Self {
         self.history = history;
+        if self.max_buffer < history {
+            self.max_buffer = history;
+        }
         self
     }
 }
@@ -76,11 +81,14 @@ pub const PLANTAR_HISTORY: usize = 200;
 /// 100 Hz frames from the resampler.
 ///
 /// The service keeps the last [`FRAME_HISTORY`] frames, so a predictor that starts later (a live
-/// swap, a restart after a crash) fills its window at once instead of waiting n frames.
+/// swap, a restart after a crash) fills its window at once instead of waiting n frames, and its
+/// mounting check has seen the last strides.
 pub const FRAMES: Topic<Frame> =
     Topic::new("exo/frames", "exo/frames", 128, 4, 10).with_history(FRAME_HISTORY);
-/// Frames kept for late joiners: the longest window a model may have.
-pub const FRAME_HISTORY: usize = 100;
+/// Frames kept for late joiners: 4 s, the window of any model up to n = 400 and, mid-walk, the
+/// last two or more strides (a new predictor's mounting check judges the swing on them at once
+/// instead of trusting a sensor whose strides it has not seen).
+pub const FRAME_HISTORY: usize = 400;
 /// Predictions, one per frame per predictor: the active one, its hot standby, a swap's
 /// candidate, and the dead publisher of a crashed predictor until its node is cleaned.
 pub const PREDICTIONS: Topic<Prediction> =

@@ -26,7 +26,14 @@
 //!   a foot IMU, whose swing is nearly symmetric) says nothing and blocks nothing: a sensor
 //!   strapped on back to front is only found once the wearer has walked a few steps
 //!   ([`MountingConfig::require_swing`] is the stricter rule: trusted only once the swing has
-//!   shown the sensor the right way round). A site whose swing sign the model does not know
+//!   shown the sensor the right way round). That grace is for the start of a session only: a
+//!   check that joins one already running (a predictor restarted, swapped in or started as a
+//!   new standby: [`MountingConfig::joined_frames`], [`MountingCheck::join_running_session`])
+//!   or that starts while the wearer walks ([`MountingConfig::moving_start_frames`]) has not
+//!   seen the strides that may have told already, and waits for its own. The live predictor
+//!   reads the last [`exo_shared::topics::FRAME_HISTORY`] frames the bus keeps, so mid-walk
+//!   those strides are often in them and it is decided before its first prediction. A site
+//!   whose swing sign the model does not know
 //!   (`align.swing_known` of the model file: the calibration's swing could not decide it) is
 //!   checked for up only.
 //!
@@ -79,6 +86,21 @@ pub struct MountingConfig {
     /// assist on a sensor strapped back to front, at the cost of the first strides after every
     /// start of the predictor. Off by default.
     pub require_swing: bool,
+    /// A check that starts while the wearer walks: a site with at least this many motion
+    /// frames among its first [`MountingConfig::settle_frames`] is trusted only once its swing
+    /// has shown it the right way round, as with [`MountingConfig::require_swing`]. A start
+    /// while standing (a session's start) needs no such proof, so its first steps are
+    /// assisted; a start in the middle of a walk knows nothing of the strides before it (they
+    /// are what would have found a sensor strapped back to front) and waits for its own. `0`:
+    /// off. At most `settle_frames`.
+    pub moving_start_frames: u32,
+    /// A live predictor that receives at least this many frames from before its start (the
+    /// bus's history: it joined a session already running — a restart after a crash, a live
+    /// swap, a new hot standby) trusts a site only once its swing has shown it the right way
+    /// round ([`MountingCheck::join_running_session`]), whatever the wearer did when it
+    /// started: the predictor before it may have found the sensor reversed, and that finding
+    /// died with it. `0`: off.
+    pub joined_frames: u32,
 }
 
 impl Default for MountingConfig {
@@ -97,6 +119,8 @@ impl Default for MountingConfig {
             max_heading_deg: 60.0,
             reversed_frames: 30,
             require_swing: false,
+            moving_start_frames: 10,
+            joined_frames: 100,
         }
     }
 }
@@ -181,6 +205,13 @@ impl MountingConfig {
                 });
             }
         }
+        if self.moving_start_frames > self.settle_frames {
+            return Err(MountingConfigError {
+                field: "moving_start_frames",
+                value: self.moving_start_frames as f64,
+                expected: "0 (off) up to settle_frames (it counts motion within them)",
+            });
+        }
         Ok(())
     }
 }
@@ -196,8 +227,10 @@ pub enum Mounting {
     Tilted { deg: f32 },
     /// The forward swing is this many degrees from the segment's `+x` about the vertical.
     Reversed { deg: f32 },
-    /// [`MountingConfig::require_swing`]: the swing has not yet shown the sensor the right way
-    /// round.
+    /// The swing has not yet shown the sensor the right way round, and it must
+    /// ([`MountingConfig::require_swing`], or a start while walking:
+    /// [`MountingConfig::moving_start_frames`], a check that joined a running session:
+    /// [`MountingConfig::joined_frames`]).
     Unconfirmed,
 }
 
@@ -224,7 +257,8 @@ impl std::fmt::Display for Mounting {
             ),
             Mounting::Unconfirmed => write!(
                 f,
-                "not yet confirmed by the swing (require_swing: walk a few steps)"
+                "not yet confirmed by the swing (joined a running session, started while \
+                 walking, or require_swing): a few steps show it"
             ),
         }
     }
@@ -244,6 +278,9 @@ struct Site {
     judge_swing: bool,
     /// The swing has been decided within the heading limit at least once.
     confirmed: bool,
+    /// The swing must confirm this site before it is trusted: it started while walking
+    /// ([`MountingConfig::moving_start_frames`]) or joined a running session.
+    must_confirm: bool,
 }
 
 impl Site {
@@ -252,6 +289,7 @@ impl Site {
             rotation,
             judge_swing,
             confirmed: false,
+            must_confirm: false,
             up: [0.0; 3],
             frames: 0,
             skew: [0.0; 2],
@@ -284,6 +322,12 @@ impl Site {
                 *s = keep * *s + h2 * w;
             }
             self.cube = keep * self.cube + h2 * h2.sqrt();
+            if cfg.moving_start_frames > 0
+                && self.frames <= cfg.settle_frames
+                && self.motion >= cfg.moving_start_frames
+            {
+                self.must_confirm = true;
+            }
         }
         self.beyond = match self.heading(cfg) {
             Some(deg) if !at_most(deg, cfg.max_heading_deg) => self.beyond.saturating_add(1),
@@ -322,7 +366,12 @@ impl Site {
         }
         match self.heading(cfg) {
             Some(deg) if self.beyond >= cfg.reversed_frames => Mounting::Reversed { deg },
-            _ if cfg.require_swing && self.judge_swing && !self.confirmed => Mounting::Unconfirmed,
+            _ if (cfg.require_swing || self.must_confirm)
+                && self.judge_swing
+                && !self.confirmed =>
+            {
+                Mounting::Unconfirmed
+            }
             _ => Mounting::Ok,
         }
     }
@@ -382,6 +431,11 @@ impl MountingCheck {
         }
     }
 
+    /// The settings.
+    pub fn config(&self) -> &MountingConfig {
+        &self.cfg
+    }
+
     /// Whether anything is checked (the model has an IMU calibration).
     pub fn active(&self) -> bool {
         self.n > 0
@@ -416,6 +470,15 @@ impl MountingCheck {
     /// The verdict after the last frame.
     pub fn verdict(&self) -> Mounting {
         self.verdict
+    }
+
+    /// This check joined a session already running (the live predictor's history frames):
+    /// from now on every site whose swing sign the model knows is trusted only once its swing
+    /// has shown it the right way round ([`MountingConfig::joined_frames`]).
+    pub fn join_running_session(&mut self) {
+        for s in self.sites.iter_mut().flatten() {
+            s.must_confirm = true;
+        }
     }
 
     /// Forgets what was seen (the sensors were strapped on again).
@@ -554,6 +617,58 @@ mod tests {
         assert!(run(&mut c, &walk(300))[100..].iter().all(Mounting::trusted));
     }
 
+    /// A check that starts in the middle of a walk (`walk` from its 3rd second: in motion from
+    /// the first frame), as a predictor restarted or swapped in mid-walk without history.
+    fn mid_walk(frames: usize) -> Vec<[f32; 6]> {
+        walk(frames + 300)[300..].to_vec()
+    }
+
+    #[test]
+    fn a_restarted_predictor_mid_walk_gave_a_back_to_front_sensor_its_first_strides_again() {
+        let back = axis_angle([0.0, 0.0, 1.0], std::f64::consts::PI);
+        let frames = as_mounted(&mid_walk(1500), &back);
+        // the default: a start while walking waits for the swing, which shows the sensor
+        // backwards: never trusted, not for one frame
+        let v = run(&mut check(), &frames);
+        assert!(v.iter().all(|m| !m.trusted()), "trusted at {:?}", {
+            v.iter().position(Mounting::trusted)
+        });
+        assert!(matches!(v.last(), Some(Mounting::Reversed { .. })));
+        // the bug: with the rule off, the frames between settling and the swing's verdict
+        // are trusted (the strides that had told the predictor before its restart are lost)
+        let off = MountingConfig {
+            moving_start_frames: 0,
+            ..Default::default()
+        };
+        let mut c = MountingCheck::new(Some(&[IDENTITY]), None, off);
+        let trusted = run(&mut c, &frames).iter().filter(|m| m.trusted()).count();
+        assert!(trusted > 0, "the rule-off run never trusted the sensor");
+    }
+
+    #[test]
+    fn a_check_started_while_walking_trusts_a_sensor_the_right_way_round_once_its_swing_shows_it() {
+        let v = run(&mut check(), &mid_walk(1500));
+        assert!(v[..99].iter().all(|m| *m == Mounting::Settling));
+        let first = v
+            .iter()
+            .position(Mounting::trusted)
+            .expect("never confirmed");
+        // 50 motion frames of a 1 Hz gait whose swing is 40 % of it: the second stride
+        assert!((99..250).contains(&first), "confirmed at frame {first}");
+        assert!(v[first..].iter().all(Mounting::trusted));
+        // a start while standing is trusted once settled, before any step (the session's start
+        // keeps its first assists)
+        let v = run(&mut check(), &walk(300));
+        assert!(v[99..200].iter().all(Mounting::trusted));
+        // a site whose swing sign the model does not know is not waited for
+        let mut c = MountingCheck::new(Some(&[IDENTITY]), Some(&[false]), Default::default());
+        assert!(
+            run(&mut c, &mid_walk(300))[99..]
+                .iter()
+                .all(Mounting::trusted)
+        );
+    }
+
     #[test]
     fn a_quarter_turn_round_the_leg_is_reversed() {
         let m = axis_angle([0.0, 0.0, 1.0], std::f64::consts::FRAC_PI_2);
@@ -634,6 +749,12 @@ mod tests {
         assert_eq!(
             e,
             "mounting.max_tilt_deg = 200: expected in (0, 180] degrees"
+        );
+        let bad: MountingConfig = toml::from_str("moving_start_frames = 150").unwrap();
+        assert_eq!(
+            bad.validate().unwrap_err().to_string(),
+            "mounting.moving_start_frames = 150: expected 0 (off) up to settle_frames (it counts \
+             motion within them)"
         );
         let e = toml::from_str::<MountingConfig>("max_tilt = 30.0").unwrap_err();
         assert!(e.to_string().contains("unknown field `max_tilt`"), "{e}");

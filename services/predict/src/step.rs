@@ -329,6 +329,8 @@ pub struct FrameStep {
     model_id: u64,
     last_index: Option<u64>,
     warming: bool,
+    /// Frames received from before this process's start (the bus's history).
+    history: u64,
     mounting: Mounting,
     stats: FrameStats,
 }
@@ -357,6 +359,7 @@ impl FrameStep {
             id,
             last_index: None,
             warming: true,
+            history: 0,
             mounting: Mounting::Settling,
             stats: FrameStats::default(),
         })
@@ -408,6 +411,21 @@ impl FrameStep {
             tracing::debug!(index = f.index, "frame sequence broken, window restarted");
         }
         self.last_index = Some(f.index);
+        // Many frames from before this process: it joined a running session (a restart, a
+        // swap, a new standby). What its predecessor's mounting check had learnt of the
+        // strides before them died with it, so the swing must confirm each sensor again.
+        if self.warming && t_in.saturating_sub(f.t_frame_ns) > WARMUP_AGE_NS {
+            self.history += 1;
+            let join = self.step.mounting.config().joined_frames;
+            if join > 0 && self.history == u64::from(join) && self.step.mounting.active() {
+                self.step.mounting.join_running_session();
+                tracing::info!(
+                    history = self.history,
+                    "joined a running session: assists held until the swing confirms each IMU \
+                     sits as the model expects"
+                );
+            }
+        }
         let p = match self.step.step_imu(&f.imu) {
             Ok(Some(p)) => p,
             Ok(None) => return Ok(false),
@@ -485,8 +503,9 @@ impl FrameStep {
                 index,
                 role,
                 site = site.map(String::as_str).unwrap_or("?"),
-                "IMU mounting not yet confirmed by the swing (require_swing): assists held \
-                 until the first steps show it"
+                "IMU mounting not yet confirmed by the swing (joined a running session, \
+                 started while walking, or require_swing): assists held until the next steps \
+                 show it"
             ),
             bad => tracing::warn!(
                 index,
@@ -664,6 +683,100 @@ mod tests {
             assert_eq!(s.stats().resets, 1);
             assert!(!after.is_empty() && after.iter().all(|(_, u)| *u == want_held_after));
         }
+    }
+
+    /// `walk` (segment frame) fed to a [`FrameStep`] as a live predictor joining at frame
+    /// `joined`: earlier frames come as the bus's history, later ones fresh. The right site
+    /// is back to front when `backwards`. Returns `untrusted` per published prediction.
+    fn joined_at(
+        walk: &[[f32; 6]],
+        joined: usize,
+        backwards: bool,
+        mounting: &MountingConfig,
+    ) -> (Vec<bool>, FrameStats) {
+        let cal = model()
+            .with_calibration(vec![crate::align::IDENTITY; 2], None, "test")
+            .unwrap();
+        let back = crate::align::axis_angle([0.0, 0.0, 1.0], std::f64::consts::PI);
+        let clock = ManualClock::new(0);
+        let mut s = FrameStep::with_mounting(cal, &GaitConfig::default(), mounting, id()).unwrap();
+        let mut published = Vec::new();
+        for (k, w) in walk.iter().enumerate() {
+            let mut f = Frame::zeroed();
+            f.index = k as u64;
+            f.t_frame_ns = k as u64 * FRAME_PERIOD_NS;
+            f.imu[0] = *w;
+            f.imu[1] = *w;
+            if backwards {
+                crate::align::rotate_site(&back, &mut f.imu[1]);
+            }
+            clock.set(k.max(joined) as u64 * FRAME_PERIOD_NS + 1_000_000);
+            let mut p = Prediction::zeroed();
+            if s.on_frame(&clock, &f, &mut p).unwrap() {
+                published.push(p.flags & flags::UNTRUSTED != 0);
+            }
+        }
+        (published, s.stats())
+    }
+
+    #[test]
+    fn a_predictor_started_mid_walk_judges_the_swing_on_the_kept_frames_before_its_first_prediction()
+     {
+        // a restart or swap in the middle of a walk: the bus hands the new predictor the last
+        // FRAME_HISTORY frames (all of them walking), then fresh ones follow
+        let history = exo_shared::topics::FRAME_HISTORY;
+        let walk = crate::align::testing::walk(300 + history + 200)[300..].to_vec();
+        for backwards in [false, true] {
+            let (published, stats) = joined_at(&walk, history, backwards, &Default::default());
+            // the kept frames only warmed the step (but the last few, young enough to count
+            // as fresh); the fresh ones were all published
+            assert!(stats.warmup as usize + 5 >= history - N, "{stats:?}");
+            assert!(published.len() >= 200, "{}", published.len());
+            // right way round: confirmed on the kept strides, trusted from the first
+            // prediction; back to front: found on them, not one prediction trusted
+            assert!(
+                published.iter().all(|u| *u == backwards),
+                "backwards {backwards}: {} of {} held",
+                published.iter().filter(|u| **u).count(),
+                published.len()
+            );
+        }
+    }
+
+    #[test]
+    fn a_restarted_predictor_trusted_a_back_to_front_sensor_its_history_had_not_walked_enough_to_judge()
+     {
+        // the kept frames: 3.3 s of standing, then 0.7 s of walking (too little to judge the
+        // swing); the walk goes on in the fresh frames
+        let crude = crate::align::testing::walk(1000);
+        let walk: Vec<_> = std::iter::repeat_n(crude[0], 130).chain(crude).collect();
+        let history = 400;
+        let (held, _) = joined_at(&walk, history, true, &Default::default());
+        assert!(held.len() > 500);
+        assert!(
+            held.iter().all(|u| *u),
+            "{} of {} trusted",
+            held.iter().filter(|u| !**u).count(),
+            held.len()
+        );
+        // the bug: without the rule, the restart trusted it until its own strides told
+        let off = MountingConfig {
+            joined_frames: 0,
+            ..Default::default()
+        };
+        let (held, _) = joined_at(&walk, history, true, &off);
+        assert!(
+            held.iter().any(|u| !*u),
+            "the rule-off run never trusted it"
+        );
+        // right way round: held only until the swing confirms it, within the next strides
+        let (held, _) = joined_at(&walk, history, false, &Default::default());
+        let first = held.iter().position(|u| !*u).expect("never confirmed");
+        assert!(first < 150, "confirmed after {first} predictions");
+        assert!(held[first..].iter().all(|u| !*u));
+        // the session's own start (no history) keeps its grace: trusted once settled
+        let (held, _) = joined_at(&walk, 0, false, &Default::default());
+        assert!(held[100..300].iter().all(|u| !*u));
     }
 
     #[test]
