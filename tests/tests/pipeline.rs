@@ -580,6 +580,98 @@ fn an_upside_down_sensor_gets_no_assist_through_kill_9_of_predictor_and_actuator
     assert_bus_clean(&prefix, Duration::from_secs(5));
 }
 
+/// Regression: a predictor restarted mid-walk gave a back-to-front sensor its first strides
+/// again. The first predictor found the sensor reversed once the wearer walked and held every
+/// assist; killed (no hot standby), its restart started afresh, and until its own strides told
+/// it trusted the sensor and the actuator assisted on wrong predictions. Now the restart judges
+/// the swing on the frames the bus kept, and a check started while walking waits for its own
+/// confirmation: no assist after the kill.
+#[test]
+fn a_restarted_predictor_mid_walk_gave_a_back_to_front_sensor_its_first_strides_again() {
+    let dir = temp_dir("backwards-restart");
+    let prefix = unique_prefix();
+    let acquire = [
+        "--source",
+        "sim",
+        "--subject-index",
+        "9",
+        "--seed",
+        "1",
+        "--sim-strap-left",
+        "backwards",
+    ];
+    let services = pipelines::standard(&["--min-horizon", "12"], &acquire);
+    let pipeline = pipelines::write(&dir, &prefix, &services, "[swap]\nstandby = false\n");
+    let p = pipeline.display().to_string();
+    let bus = Bus::open_with_prefix("test-observer", &prefix).unwrap();
+    let predictions = bus.observer(&topics::PREDICTIONS, 128).unwrap();
+    let commands = bus.observer(&topics::COMMANDS, 64).unwrap();
+    let sup = Proc::spawn(
+        "exo-supervisor",
+        &["--pipeline", &p],
+        &prefix,
+        &dir.join("supervisor.log"),
+    );
+    // per predictor pid: (trusted, untrusted, untrusted in a row) of its active predictions
+    let mut by_pid = std::collections::BTreeMap::<u32, (u64, u64, u64)>::new();
+    let mut sent = 0u64;
+    let poll = |by_pid: &mut std::collections::BTreeMap<u32, (u64, u64, u64)>, sent: &mut u64| {
+        predictions
+            .drain(|p| {
+                if p.role == exo_shared::payload::role::ACTIVE {
+                    let e = by_pid.entry((p.predictor_id >> 32) as u32).or_default();
+                    if p.flags & exo_shared::payload::flags::UNTRUSTED != 0 {
+                        e.1 += 1;
+                        e.2 += 1;
+                    } else {
+                        e.0 += 1;
+                        e.2 = 0;
+                    }
+                }
+            })
+            .unwrap();
+        commands.drain(|_| *sent += 1).unwrap();
+    };
+    // the first predictor finds the reversed sensor once the wearer walks: trusted after its
+    // settling second, then held (2 s in a row)
+    let first = eventually(Duration::from_secs(60), || {
+        poll(&mut by_pid, &mut sent);
+        by_pid
+            .iter()
+            .find(|(_, (t, _, run))| *t > 0 && *run >= 200)
+            .map(|(pid, _)| *pid)
+    });
+    let log = || read(&dir.join("logs").join("predict.log"));
+    let first = first.unwrap_or_else(|| panic!("the reversed sensor was never found\n{}", log()));
+    let before = sent;
+    // SAFETY: kill(2) of a process this test's supervisor started.
+    unsafe { libc::kill(first as i32, libc::SIGKILL) };
+    let restarted = eventually(Duration::from_secs(20), || {
+        poll(&mut by_pid, &mut sent);
+        by_pid.keys().find(|pid| **pid != first).copied()
+    })
+    .unwrap_or_else(|| panic!("no restarted predictor\n{}", log()));
+    // 8 s of walking on the restarted predictor
+    let end = std::time::Instant::now() + Duration::from_secs(8);
+    while std::time::Instant::now() < end {
+        poll(&mut by_pid, &mut sent);
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let (trusted, untrusted, _) = by_pid[&restarted];
+    drop((predictions, commands, bus));
+    stop_and_check_clean(sup, &prefix, None, &dir.join("logs"));
+    assert!(
+        untrusted > 500,
+        "the restarted predictor ran {untrusted} frames"
+    );
+    assert_eq!(
+        (trusted, sent - before),
+        (0, 0),
+        "the restarted predictor trusted the back-to-front sensor (trusted predictions, \
+         assists after the kill)"
+    );
+}
+
 #[test]
 fn ctrl_c_to_the_main_job_stops_everything() {
     let dir = temp_dir("ctrlc");
