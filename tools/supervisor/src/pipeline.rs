@@ -29,6 +29,8 @@
 //! gate_mae_n = 50.0          # handover only if the shadow agrees within this MAE (N)
 //! handover_margin_frames = 10 # the handover frame is announced this far ahead
 //! timeout_ms = 30000         # a swap that has not handed over by then is abandoned
+//! trust_wait_ms = 5000       # after the shadow, wait up to this long for the candidate's
+//!                            # mounting check to trust the IMUs while the active one's does
 //! standby = false            # a hot standby: a second process of the predictor, same model,
 //!                            # acted on when the active one misses a frame, promoted at once
 //!                            # when it dies (see docs/robustness.md, "Hot standby")
@@ -147,6 +149,12 @@ pub struct SwapSettings {
     pub gate_mae_n: f64,
     pub handover_margin_frames: u32,
     pub timeout: Duration,
+    /// After the shadow comparison, the handover waits up to this long while the candidate's
+    /// mounting check holds its predictions (`flags::UNTRUSTED`) and the active one's does
+    /// not (a candidate that joins mid-walk confirms each IMU on the swing first): the old
+    /// model keeps assisting meanwhile. Then it hands over anyway (the candidate's assists
+    /// stay held until its check trusts the IMUs). Zero: no wait.
+    pub trust_wait: Duration,
     /// Run a hot standby of the predictor service.
     pub standby: bool,
     /// CPUs of the standby (empty: the service's `cpu_affinity`). The standby and the active
@@ -167,6 +175,7 @@ impl SwapSettings {
             gate_mae_n: DEFAULT_GATE_MAE_N,
             handover_margin_frames: DEFAULT_HANDOVER_MARGIN,
             timeout: Duration::from_millis(DEFAULT_SWAP_TIMEOUT_MS),
+            trust_wait: Duration::from_millis(DEFAULT_TRUST_WAIT_MS),
             standby: false,
             standby_cpu_affinity: Vec::new(),
         }
@@ -183,6 +192,8 @@ pub const DEFAULT_GATE_MAE_N: f64 = 50.0;
 pub const DEFAULT_HANDOVER_MARGIN: u32 = 10;
 /// Default `timeout_ms`.
 pub const DEFAULT_SWAP_TIMEOUT_MS: u64 = 30_000;
+/// Default `trust_wait_ms`: a few strides, for a candidate that joined during a pause.
+pub const DEFAULT_TRUST_WAIT_MS: u64 = 5_000;
 
 /// Default `[supervisor] log_dir`.
 pub const DEFAULT_LOG_DIR: &str = "logs";
@@ -240,6 +251,7 @@ struct RawSwap {
     gate_mae_n: Option<Spanned<f64>>,
     handover_margin_frames: Option<Spanned<u64>>,
     timeout_ms: Option<Spanned<u64>>,
+    trust_wait_ms: Option<Spanned<u64>>,
     standby: Option<Spanned<bool>>,
     standby_cpu_affinity: Option<Spanned<Vec<Spanned<u64>>>>,
 }
@@ -799,6 +811,18 @@ fn swap_section(
             )?;
             swap.timeout = ms(*v.get_ref());
         }
+        if let Some(v) = &w.trust_wait_ms {
+            check_range(
+                ctx,
+                "swap.trust_wait_ms".into(),
+                *v.get_ref(),
+                nspan(v),
+                0,
+                60_000,
+                "ms",
+            )?;
+            swap.trust_wait = ms(*v.get_ref());
+        }
         if let Some(v) = &w.standby {
             if *v.get_ref() && swap.service.is_none() {
                 return Err(ctx.invalid(
@@ -1153,6 +1177,26 @@ mod tests {
         .to_string();
         assert!(
             e.contains("swap.standby") && e.contains("swap.service"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn the_handovers_wait_for_the_candidates_mounting_check_is_set_and_checked() {
+        let svc = "[[service]]\nname='predict'\ncommand='x'\n";
+        let parse =
+            |swap: &str| Pipeline::from_str(&format!("[swap]\n{swap}\n{svc}"), "/tmp/p.toml");
+        assert_eq!(
+            parse("").unwrap().swap.trust_wait,
+            Duration::from_millis(DEFAULT_TRUST_WAIT_MS)
+        );
+        assert_eq!(
+            parse("trust_wait_ms = 0").unwrap().swap.trust_wait,
+            Duration::ZERO
+        );
+        let e = parse("trust_wait_ms = 60001").unwrap_err().to_string();
+        assert!(
+            e.contains("swap.trust_wait_ms") && e.contains("p.toml:"),
             "{e}"
         );
     }

@@ -30,7 +30,7 @@ use std::path::PathBuf;
 
 use exo_shared::bus::{Bus, BusError, Pub, Sub};
 use exo_shared::payload::{
-    ActuatorEvent, Control, FEET, Frame, MAX_CELLS, Prediction, event, role,
+    ActuatorEvent, Control, FEET, Frame, MAX_CELLS, Prediction, event, flags, role,
 };
 use exo_shared::{clock, topics};
 
@@ -101,6 +101,10 @@ pub struct AgreementMeter {
     phase_total: u64,
     onsets_active: Vec<Vec<u64>>,
     onsets_candidate: Vec<Vec<u64>>,
+    /// Whether the latest prediction of each side was marked [`flags::UNTRUSTED`] (its
+    /// predictor's mounting check holds it).
+    active_untrusted: Option<bool>,
+    candidate_untrusted: Option<bool>,
 }
 
 impl AgreementMeter {
@@ -117,8 +121,16 @@ impl AgreementMeter {
         self.frames
     }
 
+    /// The candidate's latest prediction is held by its mounting check while the active one's
+    /// is not: handing over now would stop assists the old model still gives (a candidate
+    /// that joined mid-walk confirms each IMU on the swing first).
+    pub fn candidate_held(&self) -> bool {
+        self.candidate_untrusted == Some(true) && self.active_untrusted == Some(false)
+    }
+
     /// A prediction of the active predictor.
     pub fn active(&mut self, p: &Prediction) {
+        self.active_untrusted = Some(p.flags & flags::UNTRUSTED != 0);
         Self::onsets(&mut self.onsets_active, p);
         if let Some(i) = self.candidate.iter().position(|c| target(c) == target(p)) {
             let c = self.candidate.remove(i).expect("index in range");
@@ -130,6 +142,7 @@ impl AgreementMeter {
 
     /// A prediction of the candidate.
     pub fn candidate(&mut self, c: &Prediction) {
+        self.candidate_untrusted = Some(c.flags & flags::UNTRUSTED != 0);
         Self::onsets(&mut self.onsets_candidate, c);
         if let Some(i) = self.active.iter().position(|a| target(a) == target(c)) {
             let a = self.active.remove(i).expect("index in range");
@@ -487,6 +500,25 @@ mod tests {
         let r = m.report(50.0);
         assert_eq!(r.frames, 20);
         assert_eq!(r.mae_n, Some(0.0));
+    }
+
+    #[test]
+    fn the_handover_waits_for_a_candidate_whose_mounting_check_holds_while_the_active_assists() {
+        let mut m = AgreementMeter::new();
+        assert!(!m.candidate_held(), "nothing seen yet");
+        let mut held = pred(10, 100.0, 0);
+        held.flags |= flags::UNTRUSTED;
+        m.active(&pred(10, 100.0, 0));
+        m.candidate(&held);
+        assert!(m.candidate_held());
+        // the active one is held too (a mis-strapped sensor the swap is to fix): no reason
+        // to wait
+        m.active(&held);
+        assert!(!m.candidate_held());
+        // the candidate trusts the IMUs: no wait
+        m.active(&pred(11, 100.0, 0));
+        m.candidate(&pred(11, 100.0, 0));
+        assert!(!m.candidate_held());
     }
 
     #[test]

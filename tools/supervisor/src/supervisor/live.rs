@@ -89,6 +89,9 @@ pub(super) struct SwapRun {
     taken_over_ns: Option<u64>,
     /// The old predictor's prediction of the frame before the handover (or later) was seen.
     old_caught_up: bool,
+    /// When the shadow comparison had its frames (the wait for the candidate's mounting
+    /// check, `swap.trust_wait_ms`, counts from here).
+    compared_ns: Option<u64>,
 }
 
 impl Live {
@@ -671,6 +674,7 @@ impl Supervisor {
                 taken_over: false,
                 taken_over_ns: None,
                 old_caught_up: false,
+                compared_ns: None,
             });
         }
         Response::ok(message)
@@ -850,6 +854,30 @@ impl Supervisor {
                         self.finish(run, "refused", message, events);
                         return;
                     }
+                    // A candidate that joined mid-walk holds its predictions until the swing
+                    // confirms each IMU: while the old model still assists, hand over only
+                    // once it trusts them too, or after `trust_wait`.
+                    let now = clock::now_ns();
+                    let first_compared = run.compared_ns.is_none();
+                    let waited = since(*run.compared_ns.get_or_insert(now));
+                    let held = run.meter.candidate_held();
+                    if held && waited < settings.trust_wait {
+                        if first_compared {
+                            let message = format!(
+                                "the candidate's mounting check holds its predictions (it \
+                                 confirms the IMUs on the swing); the active predictor keeps \
+                                 assisting, handover when it trusts them or in {:.1} s",
+                                settings.trust_wait.as_secs_f64()
+                            );
+                            tracing::info!(service = %name, "{message}");
+                            events.push(SupervisorEvent::Swap {
+                                service: name,
+                                message,
+                            });
+                        }
+                        self.put_back(run);
+                        return;
+                    }
                     let Some(last) = self.live.as_ref().and_then(|l| l.plane.last_frame()) else {
                         self.put_back(run);
                         return;
@@ -863,9 +891,23 @@ impl Supervisor {
                     match announced {
                         Some(Ok(())) => {
                             run.phase = SwapPhase::Handover { from_frame };
+                            let waited = if held {
+                                format!(
+                                    "; its mounting check still holds its predictions after \
+                                     {:.1} s (its assists stay held until it trusts the IMUs)",
+                                    waited.as_secs_f64()
+                                )
+                            } else if waited > Duration::from_millis(100) {
+                                format!(
+                                    "; its mounting check trusted the IMUs after {:.1} s",
+                                    waited.as_secs_f64()
+                                )
+                            } else {
+                                String::new()
+                            };
                             let message = format!(
                                 "agreement {mae:.1} N MAE over {} frames; pid {pid} active from \
-                                 frame {from_frame}",
+                                 frame {from_frame}{waited}",
                                 agreement.frames
                             );
                             tracing::info!(service = %name, "{message}");
