@@ -571,7 +571,7 @@ fn summary(
     );
     let _ = writeln!(
         w,
-        "mounting check  {} of {} acted-on predictions held (an IMU not as the model expects, or settling after a start: no assist on them)",
+        "mounting check  {} of {} acted-on predictions held (an IMU not as the model expects, or a new predictor settling or waiting for the swing to confirm the IMUs: no assist on them)",
         live.untrusted, live.active
     );
     if live.untrusted > 200 && 2 * live.untrusted > live.active {
