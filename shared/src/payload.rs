@@ -59,9 +59,15 @@ pub mod flags {
     /// Assist command: sent after its planned send time (late, counted).
     pub const LATE: u32 = 1 << 4;
     /// Prediction: the predictor does not trust its inputs (an IMU does not sit the way the
-    /// model expects: upside down, reversed, still settling after a start). The actuator never
-    /// assists on it.
+    /// model expects: upside down, reversed, still settling after a start, or not yet
+    /// confirmed by the swing after joining a running session). The actuator never assists on
+    /// it.
     pub const UNTRUSTED: u32 = 1 << 5;
+    /// Prediction: trusted, and not only by the start-of-session grace: the swing has shown
+    /// every IMU whose swing sign the model knows the right way round (or there is nothing to
+    /// confirm). A swap waits for its candidate only while the active predictor's trust is
+    /// proven this way.
+    pub const CONFIRMED: u32 = 1 << 6;
 }
 
 /// Where the samples of a frame came from (`Frame::source`).

@@ -462,6 +462,19 @@ impl MountingCheck {
         verdict
     }
 
+    /// Whether the check runs and the swing has shown every site whose swing sign the model
+    /// knows the right way round at least once (a site checked for gravity only has nothing
+    /// to confirm): the trust of an [`Mounting::Ok`] verdict is then proven, not only the
+    /// start-of-session grace. False when nothing is checked (a model without IMU
+    /// calibration: nothing is proven).
+    pub fn confirmed(&self) -> bool {
+        self.n > 0
+            && self.sites[..self.n]
+                .iter()
+                .flatten()
+                .all(|s| s.confirmed || !s.judge_swing)
+    }
+
     /// The verdict on `site` after the last frame.
     pub fn site(&self, site: usize) -> Option<Mounting> {
         self.sites.get(site)?.as_ref().map(|s| s.verdict(&self.cfg))
@@ -656,6 +669,13 @@ mod tests {
         // 50 motion frames of a 1 Hz gait whose swing is 40 % of it: the second stride
         assert!((99..250).contains(&first), "confirmed at frame {first}");
         assert!(v[first..].iter().all(Mounting::trusted));
+        // a start while standing is trusted by grace, not confirmed, until the swing shows it
+        let mut c = check();
+        run(&mut c, &walk(150));
+        assert!(c.verdict().trusted() && !c.confirmed());
+        run(&mut c, &walk(600)[150..]);
+        assert!(c.confirmed());
+        assert!(!MountingCheck::new(None, None, Default::default()).confirmed());
         // a start while standing is trusted once settled, before any step (the session's start
         // keeps its first assists)
         let v = run(&mut check(), &walk(300));

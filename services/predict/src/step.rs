@@ -37,6 +37,8 @@ pub struct Predicted<'a> {
     /// Whether the IMUs sit the way the model expects ([`crate::mounting`]); anything but
     /// [`Mounting::Ok`] means: no assist on this prediction.
     pub mounting: Mounting,
+    /// The swing has confirmed every IMU it can ([`MountingCheck::confirmed`]).
+    pub confirmed: bool,
 }
 
 /// The per-frame prediction of one model: window, network, gait tracker. See the module docs.
@@ -155,6 +157,7 @@ impl PredictionStep {
             phase,
             events,
             mounting: self.mounting.verdict(),
+            confirmed: self.mounting.confirmed(),
         }))
     }
 }
@@ -332,6 +335,8 @@ pub struct FrameStep {
     /// Frames received from before this process's start (the bus's history).
     history: u64,
     mounting: Mounting,
+    /// The swing had confirmed every IMU it can at the last prediction.
+    confirmed: bool,
     stats: FrameStats,
 }
 
@@ -361,6 +366,7 @@ impl FrameStep {
             warming: true,
             history: 0,
             mounting: Mounting::Settling,
+            confirmed: false,
             stats: FrameStats::default(),
         })
     }
@@ -464,6 +470,18 @@ impl FrameStep {
         if !mounting.trusted() {
             out.flags |= flags::UNTRUSTED;
             self.stats.untrusted += 1;
+        } else if p.confirmed {
+            out.flags |= flags::CONFIRMED;
+        }
+        if p.confirmed != self.confirmed {
+            self.confirmed = p.confirmed;
+            if p.confirmed {
+                tracing::info!(
+                    index = f.index,
+                    "IMU mounting confirmed by the swing (every IMU whose swing sign the model \
+                     knows)"
+                );
+            }
         }
         out.force_mask = self.force_mask;
         out.compute_ns = clock.now_ns() - t_in;
@@ -687,13 +705,14 @@ mod tests {
 
     /// `walk` (segment frame) fed to a [`FrameStep`] as a live predictor joining at frame
     /// `joined`: earlier frames come as the bus's history, later ones fresh. The right site
-    /// is back to front when `backwards`. Returns `untrusted` per published prediction.
+    /// is back to front when `backwards`. Returns `untrusted` per published prediction, and
+    /// whether every trusted one was [`flags::CONFIRMED`].
     fn joined_at(
         walk: &[[f32; 6]],
         joined: usize,
         backwards: bool,
         mounting: &MountingConfig,
-    ) -> (Vec<bool>, FrameStats) {
+    ) -> (Vec<bool>, FrameStats, bool) {
         let cal = model()
             .with_calibration(vec![crate::align::IDENTITY; 2], None, "test")
             .unwrap();
@@ -701,6 +720,7 @@ mod tests {
         let clock = ManualClock::new(0);
         let mut s = FrameStep::with_mounting(cal, &GaitConfig::default(), mounting, id()).unwrap();
         let mut published = Vec::new();
+        let mut all_confirmed = true;
         for (k, w) in walk.iter().enumerate() {
             let mut f = Frame::zeroed();
             f.index = k as u64;
@@ -713,10 +733,12 @@ mod tests {
             clock.set(k.max(joined) as u64 * FRAME_PERIOD_NS + 1_000_000);
             let mut p = Prediction::zeroed();
             if s.on_frame(&clock, &f, &mut p).unwrap() {
-                published.push(p.flags & flags::UNTRUSTED != 0);
+                let held = p.flags & flags::UNTRUSTED != 0;
+                all_confirmed &= held || p.flags & flags::CONFIRMED != 0;
+                published.push(held);
             }
         }
-        (published, s.stats())
+        (published, s.stats(), all_confirmed)
     }
 
     #[test]
@@ -727,7 +749,10 @@ mod tests {
         let history = exo_shared::topics::FRAME_HISTORY;
         let walk = crate::align::testing::walk(300 + history + 200)[300..].to_vec();
         for backwards in [false, true] {
-            let (published, stats) = joined_at(&walk, history, backwards, &Default::default());
+            let (published, stats, confirmed) =
+                joined_at(&walk, history, backwards, &Default::default());
+            // a joined predictor trusts only what the swing confirmed
+            assert!(confirmed);
             // the kept frames only warmed the step (but the last few, young enough to count
             // as fresh); the fresh ones were all published
             assert!(stats.warmup as usize + 5 >= history - N, "{stats:?}");
@@ -751,7 +776,7 @@ mod tests {
         let crude = crate::align::testing::walk(1000);
         let walk: Vec<_> = std::iter::repeat_n(crude[0], 130).chain(crude).collect();
         let history = 400;
-        let (held, _) = joined_at(&walk, history, true, &Default::default());
+        let (held, _, _) = joined_at(&walk, history, true, &Default::default());
         assert!(held.len() > 500);
         assert!(
             held.iter().all(|u| *u),
@@ -764,19 +789,24 @@ mod tests {
             joined_frames: 0,
             ..Default::default()
         };
-        let (held, _) = joined_at(&walk, history, true, &off);
+        let (held, _, confirmed) = joined_at(&walk, history, true, &off);
+        assert!(!confirmed, "trusted by grace, never confirmed");
         assert!(
             held.iter().any(|u| !*u),
             "the rule-off run never trusted it"
         );
         // right way round: held only until the swing confirms it, within the next strides
-        let (held, _) = joined_at(&walk, history, false, &Default::default());
+        let (held, _, _) = joined_at(&walk, history, false, &Default::default());
         let first = held.iter().position(|u| !*u).expect("never confirmed");
         assert!(first < 150, "confirmed after {first} predictions");
         assert!(held[first..].iter().all(|u| !*u));
         // the session's own start (no history) keeps its grace: trusted once settled
-        let (held, _) = joined_at(&walk, 0, false, &Default::default());
+        let (held, _, confirmed) = joined_at(&walk, 0, false, &Default::default());
         assert!(held[100..300].iter().all(|u| !*u));
+        assert!(
+            !confirmed,
+            "the standing before the first stride is grace, not proof"
+        );
     }
 
     #[test]

@@ -101,9 +101,10 @@ pub struct AgreementMeter {
     phase_total: u64,
     onsets_active: Vec<Vec<u64>>,
     onsets_candidate: Vec<Vec<u64>>,
-    /// Whether the latest prediction of each side was marked [`flags::UNTRUSTED`] (its
-    /// predictor's mounting check holds it).
-    active_untrusted: Option<bool>,
+    /// Whether the active predictor's latest prediction was trusted by a mounting check the
+    /// swing had confirmed ([`flags::CONFIRMED`]), and whether the candidate's latest was held
+    /// ([`flags::UNTRUSTED`]).
+    active_confirmed: Option<bool>,
     candidate_untrusted: Option<bool>,
 }
 
@@ -122,15 +123,18 @@ impl AgreementMeter {
     }
 
     /// The candidate's latest prediction is held by its mounting check while the active one's
-    /// is not: handing over now would stop assists the old model still gives (a candidate
-    /// that joined mid-walk confirms each IMU on the swing first).
+    /// is trusted on proof (the swing confirmed its IMUs): handing over now would stop
+    /// assists the old model rightly gives (a candidate that joined mid-walk confirms each IMU
+    /// on the swing first). An active predictor trusted only by the start-of-session grace is
+    /// not waited for: the swap may be what corrects a sensor it has not judged yet.
     pub fn candidate_held(&self) -> bool {
-        self.candidate_untrusted == Some(true) && self.active_untrusted == Some(false)
+        self.candidate_untrusted == Some(true) && self.active_confirmed == Some(true)
     }
 
     /// A prediction of the active predictor.
     pub fn active(&mut self, p: &Prediction) {
-        self.active_untrusted = Some(p.flags & flags::UNTRUSTED != 0);
+        self.active_confirmed =
+            Some(p.flags & flags::CONFIRMED != 0 && p.flags & flags::UNTRUSTED == 0);
         Self::onsets(&mut self.onsets_active, p);
         if let Some(i) = self.candidate.iter().position(|c| target(c) == target(p)) {
             let c = self.candidate.remove(i).expect("index in range");
@@ -508,15 +512,20 @@ mod tests {
         assert!(!m.candidate_held(), "nothing seen yet");
         let mut held = pred(10, 100.0, 0);
         held.flags |= flags::UNTRUSTED;
-        m.active(&pred(10, 100.0, 0));
+        let mut proven = pred(10, 100.0, 0);
+        proven.flags |= flags::CONFIRMED;
+        m.active(&proven);
         m.candidate(&held);
         assert!(m.candidate_held());
-        // the active one is held too (a mis-strapped sensor the swap is to fix): no reason
-        // to wait
+        // the active one is held too (a mis-strapped sensor the swap is to fix), or trusted
+        // only by the grace of a session's start (the swap may be what corrects a sensor it
+        // has not judged yet): no wait
         m.active(&held);
         assert!(!m.candidate_held());
+        m.active(&pred(10, 100.0, 0));
+        assert!(!m.candidate_held());
         // the candidate trusts the IMUs: no wait
-        m.active(&pred(11, 100.0, 0));
+        m.active(&proven);
         m.candidate(&pred(11, 100.0, 0));
         assert!(!m.candidate_held());
     }
