@@ -371,10 +371,12 @@ fn main_job_prints_a_summary_with_predictions_and_assists() {
         "the calibrated model's predictions were acted on: {cal}"
     );
     // a normal strapping passes the predictor's mounting check: only the first second after
-    // the start (the check settling) is held
+    // the start (the check settling) is held, and after the live calibration's swap the new
+    // predictor's wait for the swing to confirm the IMUs (a joined predictor trusts only what
+    // its own check has seen; the old one, trusted by the start's grace, is not waited for)
     let m = &summary["mounting"];
     let held = m["untrusted_predictions"].as_u64().unwrap();
-    assert!(held > 0 && held <= 150, "{m}");
+    assert!(held > 0 && held <= 600, "{m}");
     // Regression: every run left its prefix's iceoryx2 node counter segment in /dev/shm.
     let left = exo_tests::bus_files(&prefix);
     assert!(left.is_empty(), "the main job left bus files: {left:?}");
