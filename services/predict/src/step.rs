@@ -420,7 +420,8 @@ impl FrameStep {
         // Many frames from before this process: it joined a running session (a restart, a
         // swap, a new standby). What its predecessor's mounting check had learnt of the
         // strides before them died with it, so the swing must confirm each sensor again.
-        if self.warming && t_in.saturating_sub(f.t_frame_ns) > WARMUP_AGE_NS {
+        let from_history = self.warming && t_in.saturating_sub(f.t_frame_ns) > WARMUP_AGE_NS;
+        if from_history {
             self.history += 1;
             let join = self.step.mounting.config().joined_frames;
             if join > 0 && self.history == u64::from(join) && self.step.mounting.active() {
@@ -443,7 +444,7 @@ impl FrameStep {
             }
         };
         if self.warming {
-            if t_in.saturating_sub(f.t_frame_ns) > WARMUP_AGE_NS {
+            if from_history {
                 self.stats.warmup += 1;
                 return Ok(false);
             }
