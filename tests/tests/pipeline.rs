@@ -410,6 +410,23 @@ fn first_live_calibration(summary: &serde_json::Value, log: &str) -> serde_json:
     first
 }
 
+/// The main job's pipeline (the simulated s10, seed 1, horizon ≥ 12) with the left IMU strapped
+/// on as `strap` says (`--sim-strap-left`) and `extra` TOML (the `[swap]` table).
+fn mis_strapped_pipeline(dir: &Path, prefix: &str, strap: &str, extra: &str) -> std::path::PathBuf {
+    let acquire = [
+        "--source",
+        "sim",
+        "--subject-index",
+        "9",
+        "--seed",
+        "1",
+        "--sim-strap-left",
+        strap,
+    ];
+    let services = pipelines::standard(&["--min-horizon", "12"], &acquire);
+    pipelines::write(dir, prefix, &services, extra)
+}
+
 /// A sensor strapped on upside down must not matter: the simulated wearer's left IMU is upside
 /// down for the whole run; the live calibration finds it (a turn of about 180°), swaps the
 /// calibrated model in past the agreement gate (the running model's inputs are known to be
@@ -419,18 +436,7 @@ fn first_live_calibration(summary: &serde_json::Value, log: &str) -> serde_json:
 fn a_sensor_strapped_upside_down_is_calibrated_away_live() {
     let dir = temp_dir("upsidedown");
     let prefix = unique_prefix();
-    let acquire = [
-        "--source",
-        "sim",
-        "--subject-index",
-        "9",
-        "--seed",
-        "1",
-        "--sim-strap-left",
-        "upside-down",
-    ];
-    let services = pipelines::standard(&["--min-horizon", "12"], &acquire);
-    let pipeline = pipelines::write(&dir, &prefix, &services, "");
+    let pipeline = mis_strapped_pipeline(&dir, &prefix, "upside-down", "");
     let out = dir.join("out");
     let mut exo = Proc::spawn(
         "exo",
@@ -504,18 +510,7 @@ fn a_sensor_strapped_upside_down_is_calibrated_away_live() {
 fn an_upside_down_sensor_gets_no_assist_through_kill_9_of_predictor_and_actuator() {
     let dir = temp_dir("upsidedown-kill9");
     let prefix = unique_prefix();
-    let acquire = [
-        "--source",
-        "sim",
-        "--subject-index",
-        "9",
-        "--seed",
-        "1",
-        "--sim-strap-left",
-        "upside-down",
-    ];
-    let services = pipelines::standard(&["--min-horizon", "12"], &acquire);
-    let pipeline = pipelines::write(&dir, &prefix, &services, "[swap]\nstandby = true\n");
+    let pipeline = mis_strapped_pipeline(&dir, &prefix, "upside-down", "[swap]\nstandby = true\n");
     let out = dir.join("out");
     let mut exo = Proc::spawn(
         "exo",
@@ -592,18 +587,7 @@ fn an_upside_down_sensor_gets_no_assist_through_kill_9_of_predictor_and_actuator
 fn a_restarted_predictor_mid_walk_gave_a_back_to_front_sensor_its_first_strides_again() {
     let dir = temp_dir("backwards-restart");
     let prefix = unique_prefix();
-    let acquire = [
-        "--source",
-        "sim",
-        "--subject-index",
-        "9",
-        "--seed",
-        "1",
-        "--sim-strap-left",
-        "backwards",
-    ];
-    let services = pipelines::standard(&["--min-horizon", "12"], &acquire);
-    let pipeline = pipelines::write(&dir, &prefix, &services, "[swap]\nstandby = false\n");
+    let pipeline = mis_strapped_pipeline(&dir, &prefix, "backwards", "[swap]\nstandby = false\n");
     let p = pipeline.display().to_string();
     let bus = Bus::open_with_prefix("test-observer", &prefix).unwrap();
     let predictions = bus.observer(&topics::PREDICTIONS, 128).unwrap();
